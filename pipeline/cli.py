@@ -1,0 +1,108 @@
+"""Command-line entry point: ``python -m pipeline <command>``. main() only parses arguments."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from randomization import ParamError
+from robots import RobotError
+
+# Errors a user can cause: one readable line and exit code 2, never a traceback.
+USER_ERRORS = (RobotError, ParamError)
+
+
+def _add_robot_args(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_mutually_exclusive_group(required=True)
+    group.add_argument("--robot", metavar="NAME", help="a registered robot (see `python -m pipeline robots`)")
+    group.add_argument(
+        "--urdf", metavar="PATH", type=Path, help="your own URDF (package:// meshes are resolved or dropped)"
+    )
+
+
+def cmd_robots(args: argparse.Namespace) -> int:
+    import robots
+
+    names = robots.available() if args.urdf is None else [None]
+    rows = []
+    for name in names:
+        r = robots.resolve(name, args.urdf) if name is None else robots.load(name)
+        rows.append((r.name, ", ".join(r.joint_names), ", ".join(r.actuated), r.actuator_kind))
+    widths = [max(len(row[i]) for row in rows + [("name", "joints", "actuated", "actuator")]) for i in range(4)]
+    print("  ".join(h.ljust(w) for h, w in zip(("name", "joints", "actuated", "actuator"), widths, strict=True)))
+    for row in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)))
+    return 0
+
+
+def cmd_parity(args: argparse.Namespace) -> int:
+    import robots
+    from pipeline.parity import format_table, run_parity
+
+    robot = robots.resolve(args.robot, args.urdf)
+    for note in robot.urdf.notes:
+        print(f"note: {note}")
+    rows = run_parity(robot, samples=args.samples, seed=args.seed, duration_s=args.duration)
+    print(format_table(robot, rows))
+    if args.json is not None:
+        payload = [
+            {
+                "condition": r.condition,
+                "check": r.check,
+                "pair": list(r.pair),
+                "error": r.error,
+                "tolerance": r.tolerance,
+                "dropped": list(r.dropped),
+            }
+            for r in rows
+        ]
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.json.with_suffix(args.json.suffix + ".tmp")
+        tmp.write_text(json.dumps({"robot": robot.name, "rows": payload}, indent=2))
+        tmp.replace(args.json)
+    failed = [r for r in rows if not r.passed]
+    if failed:
+        print(f"parity FAILED: {len(failed)} of {len(rows)} checks above tolerance", file=sys.stderr)
+        return 1
+    print(f"parity passed: {len(rows)} checks")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m pipeline",
+        description="Sim-to-real transfer evaluation: train in MuJoCo, measure what survives in PyBullet and a Pinocchio reality proxy.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("robots", help="list the registered robots (name, joints, actuated joints)")
+    p.add_argument("--urdf", metavar="PATH", type=Path, help="describe your own URDF instead")
+    p.set_defaults(func=cmd_robots)
+
+    p = sub.add_parser(
+        "parity",
+        help="check that MuJoCo, PyBullet and Pinocchio agree (accelerations, 1 s rollouts), nominal and perturbed",
+    )
+    _add_robot_args(p)
+    p.add_argument("--samples", type=int, default=64, help="random states for the acceleration check (default 64)")
+    p.add_argument("--seed", type=int, default=0, help="seed for states, torques and command sequences (default 0)")
+    p.add_argument(
+        "--duration", type=float, default=1.0, metavar="S", help="rollout length in simulated seconds (default 1)"
+    )
+    p.add_argument("--json", type=Path, metavar="PATH", help="also write the table as JSON")
+    p.set_defaults(func=cmd_parity)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except USER_ERRORS as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130

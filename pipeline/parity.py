@@ -1,0 +1,313 @@
+"""Backend parity: prove the interface before any transfer gap is reported.
+
+Two checks per backend pair, at nominal parameters and at a perturbed set:
+
+(a) forward dynamics: joint accelerations at random states (within joint limits) and random joint
+    torques. Error = max over samples of ||a_x - a_y||_inf / max(||a_y||_inf, 1 rad/s²), so it is
+    relative for large accelerations and absolute (rad/s²) near zero.
+(b) open-loop rollouts: the same command sequence for 1 s of simulated time from the same state.
+    Error = max over the trajectory of |q_x - q_y| (rad or m).
+
+Tolerances (why these numbers; measured values are in the README):
+- MuJoCo vs Pinocchio accelerations <= 1e-6 relative: both are exact rigid-body algorithms on the
+  same inertias and agree to ~1e-15 at nominal. With Coulomb friction, MuJoCo solves frictionloss
+  as a soft constraint (impedance 0.9999), which leaves ~1e-7 where a joint sticks.
+- pairs with PyBullet <= 1e-3 relative: PyBullet's acceleration is read from one step,
+  (v' - v) / h, and its friction motor is an iterative LCP (measured: <= 3e-9).
+- rollouts, MuJoCo vs Pinocchio: the same integration scheme at the same timestep (semi-implicit
+  Euler, implicit damping), so without friction they differ by round-off, which a chaotic system
+  (acrobot) amplifies: 1e-6 rad (or m) over 1 s. With Coulomb friction MuJoCo's soft constraint
+  differs by its impedance where a joint sticks: 1e-4.
+- rollouts with PyBullet: PyBullet integrates damping explicitly, which differs from the implicit
+  scheme by O(h D / M) per step: measured 3e-5 to 3e-4 rad over 1 s on the shipped robots, 1.5e-3
+  on a light third-party double pendulum (h D / M = 0.1): 1e-2. Interface bugs (joint order,
+  inertia import, default motors) show as 1e-1 to 1 rad.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import combinations
+
+import numpy as np
+
+from pipeline.sim import BACKENDS, JointState, make_simulator
+from randomization import PARAM_FIELDS, ParamBatch, PhysicsParams
+from robots import Robot
+
+EXACT_PAIR = frozenset({"mujoco", "pinocchio"})
+"""The pair that shares one integration scheme and exact rigid-body algorithms."""
+FD_TOLERANCE = {True: 1e-6, False: 1e-3}
+"""By 'is the exact pair'."""
+ROLLOUT_TOLERANCE = {
+    (True, "nominal"): 1e-6,
+    (True, "perturbed"): 1e-4,
+    (False, "nominal"): 1e-2,
+    (False, "perturbed"): 1e-2,
+}
+"""By ('is the exact pair', condition)."""
+MIN_SLIDING_SPEED = 0.2
+"""Sampled joint speeds are at least this (rad/s or m/s) so Coulomb friction slides, where its
+force is unambiguous (-F sign v) in every engine; at rest it is set-valued."""
+
+
+def perturbed_params(robot: Robot) -> PhysicsParams:
+    """The perturbed set the parity check must also pass: masses x1.3, added damping, friction and
+    armature, and the other mappings too (inertia, COM, PD gains, torque limits).
+
+    Damping, friction and armature are sized by each joint's inertia at the default pose (a 20 g
+    wrist and a 5 kg shoulder get the same relative perturbation): damping with a 10 s time
+    constant, friction able to decelerate the joint at 2 rad/s², armature 10 % of the inertia.
+    """
+    from pipeline.sim.pinocchio_backend import PinocchioSimulator
+
+    inertia = np.diag(PinocchioSimulator(robot, 1).joint_inertia(np.array(robot.default_pose)))
+    return PhysicsParams(
+        link_mass_scale={n: 1.3 for n in robot.link_names},
+        link_inertia_scale={n: 0.8 for n in robot.link_names},
+        link_com_offset_m={n: (0.01, -0.005, 0.02) for n in robot.link_names},
+        joint_damping_delta={n: 0.1 * m for n, m in zip(robot.joint_names, inertia, strict=True)},
+        joint_friction_delta={n: 2.0 * m for n, m in zip(robot.joint_names, inertia, strict=True)},
+        joint_armature_delta={n: 0.1 * m for n, m in zip(robot.joint_names, inertia, strict=True)},
+        pd_gain_scale={n: 1.2 for n in robot.actuated},
+        torque_limit_scale={n: 0.9 for n in robot.actuated},
+    )
+
+
+def restrict(params: PhysicsParams, supported: frozenset[str]) -> tuple[PhysicsParams, tuple[str, ...]]:
+    """Params with the fields outside ``supported`` left nominal, and the names of those dropped."""
+    data = params.to_dict()
+    dropped = tuple(name for name in PARAM_FIELDS if data[name] and name not in supported)
+    return PhysicsParams.from_dict({k: v for k, v in data.items() if k not in dropped}), dropped
+
+
+def sample_states(robot: Robot, n: int, rng: np.random.Generator) -> tuple[JointState, np.ndarray]:
+    """Random states within the joint limits, and joint torques g(q) + M(q) u, u ~ U(-20, 20) rad/s².
+
+    Torques are sized by the robot's own inertia, not drawn up to the URDF effort limit: a limit of
+    35 N·m on a 20 g link means 1e5 rad/s², where friction is set-valued in every sample.
+    """
+    from pipeline.sim.pinocchio_backend import PinocchioSimulator
+
+    lower, upper = robot.position_limits()
+    lower = np.where(np.isfinite(lower), lower, -np.pi)
+    upper = np.where(np.isfinite(upper), upper, np.pi)
+    # Stay clear of the limits: MuJoCo and PyBullet activate limit constraints there, Pinocchio has none.
+    margin = 0.05 * (upper - lower)
+    pos = rng.uniform(lower + margin, upper - margin, size=(n, robot.n_joints))
+    speed = rng.uniform(MIN_SLIDING_SPEED, 2.0, size=(n, robot.n_joints))
+    vel = speed * rng.choice([-1.0, 1.0], size=(n, robot.n_joints))
+    u = rng.uniform(-20.0, 20.0, size=(n, robot.n_joints))
+    ref = PinocchioSimulator(robot, 1)
+    zero = np.zeros(robot.n_joints)
+    torque = np.array([ref.inverse_dynamics(pos[i], zero, zero) + ref.joint_inertia(pos[i]) @ u[i] for i in range(n)])
+    return JointState(pos, vel), torque
+
+
+def sliding_mask(robot: Robot, params: PhysicsParams, state: JointState, torque: np.ndarray) -> np.ndarray:
+    """(N,) True where every joint with Coulomb friction keeps its direction of motion for 3 steps.
+
+    Friction is set-valued where a joint can stop within a step, and each engine regularises that
+    differently (MuJoCo's soft constraint leaves ~1e-5 relative there), so the acceleration check
+    compares friction where it is -F sign(v) in every engine; sticking is compared in rollouts.
+    """
+    from pipeline.sim.pinocchio_backend import PinocchioSimulator
+
+    resolved = ParamBatch.from_params(robot, params, 1)
+    has_friction = resolved.joint_friction(robot)[0] > 0
+    if not has_friction.any():
+        return np.ones(state.num_envs, dtype=bool)
+    frictionless = params.to_dict()
+    frictionless["joint_friction_delta"] = {j.name: -j.friction for j in robot.joints}
+    ref = PinocchioSimulator(robot, state.num_envs)
+    ref.set_params(ParamBatch.from_params(robot, PhysicsParams.from_dict(frictionless), state.num_envs))
+    acc = ref.forward_dynamics(state, torque)
+    keeps = np.abs(state.joint_vel) > 3.0 * robot.timestep_s * np.abs(acc)
+    return np.all(keeps | ~has_friction, axis=1)
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """An open-loop experiment: start state and one command per control step."""
+
+    start: JointState
+    commands: np.ndarray
+    """(steps, A) torques or PD targets."""
+    substeps: int
+    """Physics steps each command is held for."""
+
+
+def make_rollout(robot: Robot, params: PhysicsParams, duration_s: float, rng: np.random.Generator) -> Rollout:
+    """Open-loop commands that keep any robot inside its joint limits for the whole rollout.
+
+    Torque robots: the torques that track a smooth reference motion, from Pinocchio's inverse
+    dynamics at the given parameters. Each joint moves monotonically, q(t) = q0 + A sin(pi t / 3T),
+    by at most 0.5 rad (or m) and half the way to its limit, so velocities never cross zero
+    (no stick-slip) and no limit is touched (MuJoCo and PyBullet resolve limits differently;
+    Pinocchio has none). Random torques at a URDF's effort limit would fling light links into their
+    limits. Unactuated joints get no torque and move passively.
+    PD robots: position targets within 0.3 rad of the default pose, held per control step.
+    """
+    from pipeline.sim.pinocchio_backend import PinocchioSimulator
+
+    idx = robot.actuated_index
+    q0 = np.array(robot.default_pose)
+    if robot.actuator_kind == "pd":
+        steps = max(1, round(duration_s / robot.control_dt_s))
+        targets = q0[idx] + rng.uniform(-0.3, 0.3, size=(steps, len(idx)))
+        return Rollout(JointState(q0[None], np.zeros((1, robot.n_joints))), targets, robot.decimation)
+    # One torque per physics step: a torque held for a whole control period would let a light,
+    # gravity-unstable arm drift off the reference into its limits.
+    steps = max(1, round(duration_s / robot.timestep_s))
+    lower, upper = robot.position_limits()
+    direction = rng.choice([-1.0, 1.0], size=robot.n_joints)
+    room = np.where(direction > 0, upper - q0, q0 - lower)
+    amplitude = direction * np.minimum(0.5, 0.5 * room) * rng.uniform(0.5, 1.0, size=robot.n_joints)
+    total_s = steps * robot.timestep_s
+    w = np.pi / (3 * total_s)
+    ref = PinocchioSimulator(robot, 1)
+    ref.set_params(ParamBatch.from_params(robot, params, 1))
+    commands = []
+    for k in range(steps):
+        t = k * robot.timestep_s
+        pos = q0 + amplitude * np.sin(w * t)
+        vel = amplitude * w * np.cos(w * t)
+        acc = -amplitude * w**2 * np.sin(w * t)
+        commands.append(ref.inverse_dynamics(pos, vel, acc)[idx])
+    limit = np.array(robot.torque_limit)
+    start = JointState(q0[None], (amplitude * w)[None])
+    return Rollout(start, np.clip(np.array(commands), -limit, limit), 1)
+
+
+@dataclass(frozen=True)
+class ParityRow:
+    condition: str
+    """'nominal' or 'perturbed'."""
+    check: str
+    """'accel' (forward dynamics, relative) or 'rollout' (max |q| difference over 1 s)."""
+    pair: tuple[str, str]
+    error: float
+    tolerance: float
+    dropped: tuple[str, ...] = ()
+    """Parameters left nominal for this pair because a backend cannot express them."""
+    note: str = ""
+
+    @property
+    def passed(self) -> bool:
+        return bool(np.isfinite(self.error) and self.error <= self.tolerance)
+
+
+def _accel_row(robot, condition, pair, params, dropped, state, torque) -> ParityRow:
+    a, b = pair
+    samples = state.num_envs
+    sliding = sliding_mask(robot, params, state, torque)
+    note = ""
+    if sliding.sum() < samples // 4:
+        # Friction this strong sticks nearly everywhere: compare the rigid-body and damping
+        # terms without it here (the rollouts still compare friction, sticking included).
+        data = params.to_dict()
+        data["joint_friction_delta"] = {j.name: -j.friction for j in robot.joints}
+        params = PhysicsParams.from_dict(data)
+        note = f"friction left out: it sticks in {samples - int(sliding.sum())} of {samples} states"
+        sliding = np.ones(samples, dtype=bool)
+    elif not sliding.all():
+        note = f"{int(sliding.sum())} of {samples} states slide; friction is set-valued in the others"
+    acc = {}
+    for name in pair:
+        sim = make_simulator(name, robot, samples)
+        sim.set_params(ParamBatch.from_params(robot, params, samples))
+        acc[name] = sim.forward_dynamics(state, torque)
+        sim.close()
+    scale = np.maximum(np.abs(acc[b]).max(axis=1), 1.0)
+    errors = np.abs(acc[a] - acc[b]).max(axis=1) / scale
+    tol = FD_TOLERANCE[frozenset(pair) == EXACT_PAIR]
+    return ParityRow(condition, "accel", pair, float(np.max(errors[sliding])), tol, dropped, note)
+
+
+def _rollout_row(robot, condition, pair, params, dropped, rollout: Rollout) -> ParityRow:
+    trajectories = {}
+    for name in pair:
+        sim = make_simulator(name, robot, 1)
+        sim.set_params(ParamBatch.from_params(robot, params, 1))
+        sim.reset(rollout.start)
+        traj = []
+        for command in rollout.commands:
+            sim.step(command[None], rollout.substeps)
+            traj.append(sim.state().joint_pos[0])
+        trajectories[name] = np.array(traj)
+        sim.close()
+    a, b = pair
+    error = float(np.max(np.abs(trajectories[a] - trajectories[b])))
+    at_limit = [name for name, traj in trajectories.items() if _touches_limit(robot, traj)]
+    notes = [f"joint limit reached in {', '.join(at_limit)}: limits are resolved differently"] if at_limit else []
+    if "pybullet" in pair:
+        notes += explicit_damping_warnings(robot, params)
+    note = "; ".join(notes)
+    tol = ROLLOUT_TOLERANCE[(frozenset(pair) == EXACT_PAIR, condition)]
+    return ParityRow(condition, "rollout", pair, error, tol, dropped, note)
+
+
+def run_parity(
+    robot: Robot,
+    samples: int = 64,
+    seed: int = 0,
+    duration_s: float = 1.0,
+    backends: tuple[str, ...] = BACKENDS,
+) -> list[ParityRow]:
+    rows: list[ParityRow] = []
+    conditions = {"nominal": PhysicsParams(), "perturbed": perturbed_params(robot)}
+    for c, (condition, params) in enumerate(conditions.items()):
+        state, torque = sample_states(robot, samples, np.random.default_rng([seed, c]))
+        for pair in combinations(backends, 2):
+            pair_params, dropped = restrict(params, _supported(pair[0]) & _supported(pair[1]))
+            rows.append(_accel_row(robot, condition, pair, pair_params, dropped, state, torque))
+            # The same draw for every pair; the reference torques use the pair's own parameters.
+            rollout = make_rollout(robot, pair_params, duration_s, np.random.default_rng([seed, c, 2]))
+            rows.append(_rollout_row(robot, condition, pair, pair_params, dropped, rollout))
+    return rows
+
+
+def explicit_damping_warnings(robot: Robot, params: PhysicsParams) -> list[str]:
+    """Joints whose damping PyBullet's explicit integration cannot take at this timestep.
+
+    Explicit damping is stable while h D / M_jj < 2 (M_jj the joint's inertia at the default pose)."""
+    from pipeline.sim.pinocchio_backend import PinocchioSimulator
+
+    ref = PinocchioSimulator(robot, 1)
+    ref.set_params(ParamBatch.from_params(robot, params, 1))
+    inertia = np.diag(ref.joint_inertia(np.array(robot.default_pose)))
+    ratio = robot.timestep_s * ref.params.joint_damping(robot)[0] / inertia
+    return [
+        f"PyBullet's explicit damping is unstable on {name} (h D / M = {r:.3g}, needs < 2)"
+        for name, r in zip(robot.joint_names, ratio, strict=True)
+        if r >= 2.0
+    ]
+
+
+def _touches_limit(robot: Robot, trajectory: np.ndarray) -> bool:
+    lower, upper = robot.position_limits()
+    margin = 1e-3 * np.where(np.isfinite(upper - lower), upper - lower, 1.0)
+    return bool(np.any(trajectory <= lower + margin) or np.any(trajectory >= upper - margin))
+
+
+def _supported(backend: str) -> frozenset[str]:
+    if backend == "pybullet":
+        from pipeline.sim.pybullet_backend import PybulletSimulator
+
+        return PybulletSimulator.supported_params
+    return frozenset(PARAM_FIELDS)
+
+
+def format_table(robot: Robot, rows: list[ParityRow]) -> str:
+    header = (
+        f"parity for {robot.name}: {robot.n_joints} joints, {robot.actuator_kind} actuators, dt {robot.timestep_s:g} s"
+    )
+    lines = [header, f"{'condition':<10} {'check':<8} {'pair':<20} {'max error':>10} {'tolerance':>10}  result"]
+    for r in rows:
+        notes = ([f"{', '.join(r.dropped)} left nominal"] if r.dropped else []) + ([r.note] if r.note else [])
+        note = f"  ({'; '.join(notes)})" if notes else ""
+        verdict = "ok" if r.passed else "FAIL"
+        lines.append(
+            f"{r.condition:<10} {r.check:<8} {' vs '.join(r.pair):<20} {r.error:>10.2e} {r.tolerance:>10.0e}  {verdict}{note}"
+        )
+    return "\n".join(lines)

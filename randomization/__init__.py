@@ -1,0 +1,5 @@
+"""Engine-neutral physical parameters (and, later, DR distributions and reality profiles)."""
+
+from randomization.params import PARAM_FIELDS, ParamBatch, ParamError, PhysicsParams
+
+__all__ = ["PARAM_FIELDS", "ParamBatch", "ParamError", "PhysicsParams"]

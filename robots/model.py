@@ -1,0 +1,226 @@
+"""A robot: its URDF (kinematics, inertia) plus the metadata every backend needs alike.
+
+Metadata is data (``robot.toml`` beside the URDF): actuated joints by name, the actuator model
+(joint torque, or PD with kp/kd computed at the physics rate), torque limits, default pose,
+physics timestep and control decimation. A user's own URDF gets documented defaults.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from robots.urdf import RobotError, UrdfJoint, UrdfModel, load_urdf
+
+ACTUATOR_KINDS = ("torque", "pd")
+DEFAULT_TIMESTEP_S = 0.002
+DEFAULT_DECIMATION = 10
+DEFAULT_TORQUE_LIMIT = 100.0
+"""Used for a user URDF joint whose <limit effort> is missing or zero (N·m or N)."""
+
+
+@dataclass(frozen=True)
+class Robot:
+    """Everything engine-neutral about a robot. Arrays follow ``joint_names`` (canonical order)."""
+
+    name: str
+    urdf: UrdfModel
+    joint_names: tuple[str, ...]
+    """Canonical joint order: the movable joints in URDF document order. Backends map to it by name."""
+    actuated: tuple[str, ...]
+    """Actuated joints by name, a subset of joint_names in canonical order."""
+    actuator_kind: str
+    """'torque': commands are joint torques. 'pd': commands are position targets, held for the
+    control period, with tau = kp (target - q) - kd qd computed at every physics step."""
+    kp: tuple[float, ...]
+    """PD stiffness per actuated joint (N·m/rad or N/m); zeros for torque robots."""
+    kd: tuple[float, ...]
+    """PD damping per actuated joint (N·m·s/rad or N·s/m); zeros for torque robots."""
+    torque_limit: tuple[float, ...]
+    """Symmetric limit per actuated joint (N·m or N); every backend clamps the command to it."""
+    default_pose: tuple[float, ...]
+    """Per joint (rad or m)."""
+    timestep_s: float
+    decimation: int
+    """Physics steps per control step."""
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def control_dt_s(self) -> float:
+        return self.timestep_s * self.decimation
+
+    @property
+    def joints(self) -> tuple[UrdfJoint, ...]:
+        by_name = {j.name: j for j in self.urdf.movable_joints}
+        return tuple(by_name[n] for n in self.joint_names)
+
+    @property
+    def link_names(self) -> tuple[str, ...]:
+        """Links whose inertial parameters can be perturbed: those that carry mass and move."""
+        return tuple(li.name for li in self.urdf.inertials if li.name in self.moving_links)
+
+    @property
+    def moving_links(self) -> frozenset[str]:
+        children: dict[str, list[UrdfJoint]] = {}
+        for j in self.urdf.joints:
+            children.setdefault(j.parent, []).append(j)
+        moving: set[str] = set()
+
+        def walk(link: str, moves: bool) -> None:
+            if moves:
+                moving.add(link)
+            for j in children.get(link, []):
+                walk(j.child, moves or j.type != "fixed")
+
+        walk(self.urdf.root_link, False)
+        return frozenset(moving)
+
+    @property
+    def actuated_index(self) -> np.ndarray:
+        """Indices of the actuated joints in canonical order."""
+        return np.array([self.joint_names.index(n) for n in self.actuated], dtype=np.int64)
+
+    def position_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        joints = self.joints
+        return np.array([j.lower for j in joints]), np.array([j.upper for j in joints])
+
+    def is_continuous(self) -> np.ndarray:
+        return np.array([j.type == "continuous" for j in self.joints])
+
+
+def _per_joint(table: dict, names: tuple[str, ...], key: str, where: str, default: float | None) -> tuple[float, ...]:
+    unknown = set(table) - set(names)
+    if unknown:
+        raise RobotError(f"{where}: {key} names unknown joint(s): {', '.join(sorted(unknown))}")
+    values = []
+    for n in names:
+        if n not in table and default is None:
+            raise RobotError(f"{where}: {key} has no value for joint '{n}'")
+        v = table.get(n, default)
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            raise RobotError(f"{where}: {key}.{n} must be a finite number, got {v!r}")
+        values.append(float(v))
+    return tuple(values)
+
+
+_META_KEYS = {
+    "name",
+    "urdf",
+    "source",
+    "timestep_s",
+    "decimation",
+    "actuator",
+    "default_pose",
+}
+_ACTUATOR_KEYS = {"kind", "joints", "kp", "kd", "torque_limit"}
+
+
+def build_robot(urdf: UrdfModel, meta: dict, where: str) -> Robot:
+    """Combine a parsed URDF with a metadata table (already read from TOML), strictly."""
+    unknown = set(meta) - _META_KEYS
+    if unknown:
+        raise RobotError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
+    actuator = meta.get("actuator", {})
+    unknown = set(actuator) - _ACTUATOR_KEYS
+    if unknown:
+        raise RobotError(f"{where}: unknown key(s) actuator.{', actuator.'.join(sorted(unknown))}")
+    joint_names = tuple(j.name for j in urdf.movable_joints)
+    actuated_list = actuator.get("joints", list(joint_names))
+    bad = [n for n in actuated_list if n not in joint_names]
+    if bad:
+        raise RobotError(f"{where}: actuator.joints names unknown joint(s): {', '.join(bad)}")
+    actuated = tuple(n for n in joint_names if n in actuated_list)
+    kind = actuator.get("kind", "torque")
+    if kind not in ACTUATOR_KINDS:
+        raise RobotError(f"{where}: actuator.kind must be one of {ACTUATOR_KINDS}, got {kind!r}")
+    zeros = {n: 0.0 for n in actuated}
+    kp = _per_joint(
+        actuator.get("kp", zeros if kind == "torque" else {}),
+        actuated,
+        "actuator.kp",
+        where,
+        None,
+    )
+    kd = _per_joint(
+        actuator.get("kd", zeros if kind == "torque" else {}),
+        actuated,
+        "actuator.kd",
+        where,
+        None,
+    )
+    if any(v < 0 for v in kp + kd):
+        raise RobotError(f"{where}: actuator.kp and actuator.kd must be non-negative")
+    by_name = {j.name: j for j in urdf.movable_joints}
+    urdf_limits = {
+        n: by_name[n].effort_limit if math.isfinite(by_name[n].effort_limit) else DEFAULT_TORQUE_LIMIT for n in actuated
+    }
+    torque_limit = _per_joint(
+        {**urdf_limits, **actuator.get("torque_limit", {})},
+        actuated,
+        "actuator.torque_limit",
+        where,
+        None,
+    )
+    if any(v <= 0 for v in torque_limit):
+        raise RobotError(f"{where}: actuator.torque_limit must be positive")
+    pose_table = meta.get("default_pose", {})
+    given = _per_joint(pose_table, joint_names, "default_pose", where, 0.0)
+    default_pose = []
+    for n, q in zip(joint_names, given, strict=True):
+        j = by_name[n]
+        if n in pose_table:
+            if not j.lower <= q <= j.upper:
+                raise RobotError(
+                    f"{where}: default_pose.{n} = {q:g} is outside the joint limits [{j.lower:g}, {j.upper:g}]"
+                )
+        elif math.isfinite(j.lower):
+            # Unspecified: 0, kept a tenth of the range away from the limits (a pose on a limit
+            # would start every rollout against a limit constraint).
+            margin = 0.1 * (j.upper - j.lower)
+            q = float(np.clip(0.0, j.lower + margin, j.upper - margin))
+        default_pose.append(q)
+    default_pose = tuple(default_pose)
+    timestep = meta.get("timestep_s", DEFAULT_TIMESTEP_S)
+    decimation = meta.get("decimation", DEFAULT_DECIMATION)
+    if not isinstance(timestep, (int, float)) or not 0 < timestep <= 0.1:
+        raise RobotError(f"{where}: timestep_s must be in (0, 0.1] s, got {timestep!r}")
+    if not isinstance(decimation, int) or isinstance(decimation, bool) or decimation < 1:
+        raise RobotError(f"{where}: decimation must be a positive integer, got {decimation!r}")
+    return Robot(
+        name=meta.get("name", urdf.name),
+        urdf=urdf,
+        joint_names=joint_names,
+        actuated=actuated,
+        actuator_kind=kind,
+        kp=kp,
+        kd=kd,
+        torque_limit=torque_limit,
+        default_pose=default_pose,
+        timestep_s=float(timestep),
+        decimation=decimation,
+    )
+
+
+def load_robot_dir(folder: Path) -> Robot:
+    meta_path = folder / "robot.toml"
+    try:
+        meta = tomllib.loads(meta_path.read_text())
+    except FileNotFoundError:
+        raise RobotError(f"{meta_path}: missing robot metadata") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise RobotError(f"{meta_path}: not valid TOML ({exc})") from None
+    urdf = load_urdf(folder / meta.get("urdf", f"{folder.name}.urdf"))
+    return build_robot(urdf, meta, str(meta_path))
+
+
+def robot_from_urdf(path: str | Path, meta: dict | None = None) -> Robot:
+    """A user's URDF: every movable joint torque-actuated at its URDF effort limit, unless meta says otherwise."""
+    urdf = load_urdf(path)
+    return build_robot(urdf, meta or {}, str(path))

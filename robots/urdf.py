@@ -1,0 +1,368 @@
+"""Read, validate and sanitise a URDF into the one description every backend loads.
+
+The URDF is the single source of truth for kinematics and inertia. This module turns a user's
+file (which may reference meshes through ``package://`` paths, carry Gazebo tags, or have joints
+whose lower and upper limits are equal) into a *physics URDF*: the same kinematic tree and
+inertial parameters, with mesh geometry removed. Fixed-base dynamics take inertia from the
+``<inertial>`` tags only (we never let an engine derive inertia from geometry), and contacts are
+disabled in every backend, so meshes carry no physics; their resolved paths are kept for
+rendering.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+MOVABLE_JOINT_TYPES = ("revolute", "continuous", "prismatic")
+
+
+class RobotError(ValueError):
+    """A robot description (URDF or metadata) that cannot be used; the message names the problem."""
+
+
+@dataclass(frozen=True)
+class LinkInertial:
+    """A link's inertial parameters, expressed in the link frame."""
+
+    name: str
+    mass_kg: float
+    com_m: tuple[float, float, float]
+    """Centre of mass in the link frame."""
+    inertia_com_kgm2: tuple[tuple[float, ...], ...]
+    """3x3 rotational inertia about the COM, axes of the link frame."""
+
+
+@dataclass(frozen=True)
+class UrdfJoint:
+    name: str
+    type: str
+    """One of revolute, continuous, prismatic, fixed."""
+    parent: str
+    child: str
+    lower: float
+    """Position limit (rad or m); -inf when unlimited."""
+    upper: float
+    effort_limit: float
+    """N·m or N; inf when the URDF gives none (effort <= 0)."""
+    velocity_limit: float
+    damping: float
+    """Viscous damping from <dynamics>, N·m·s/rad or N·s/m."""
+    friction: float
+    """Coulomb friction from <dynamics>, N·m or N."""
+
+
+@dataclass(frozen=True)
+class UrdfModel:
+    name: str
+    path: Path | None
+    joints: tuple[UrdfJoint, ...]
+    """All joints, in document order."""
+    inertials: tuple[LinkInertial, ...]
+    """Links that carry mass, in document order."""
+    root_link: str
+    physics_urdf: str
+    """Sanitised URDF text that every backend loads."""
+    meshes: dict[str, str] = field(default_factory=dict)
+    """Resolved mesh file per '<link>/<visual|collision>/<index>', for rendering."""
+    notes: tuple[str, ...] = ()
+    """What sanitising changed, in words."""
+
+    @property
+    def movable_joints(self) -> tuple[UrdfJoint, ...]:
+        return tuple(j for j in self.joints if j.type in MOVABLE_JOINT_TYPES)
+
+
+def _floats(text: str | None, n: int, default: float, what: str) -> tuple[float, ...]:
+    if text is None:
+        return (default,) * n
+    parts = text.split()
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        raise RobotError(f"{what}: expected {n} numbers, got {text!r}") from None
+    if len(values) != n or not all(math.isfinite(v) for v in values):
+        raise RobotError(f"{what}: expected {n} finite numbers, got {text!r}")
+    return values
+
+
+def _attr_float(elem: ET.Element | None, key: str, default: float, what: str) -> float:
+    if elem is None or elem.get(key) is None:
+        return default
+    return _floats(elem.get(key), 1, default, f"{what} {key}")[0]
+
+
+def rpy_to_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
+    """URDF fixed-axis roll-pitch-yaw: R = Rz(yaw) @ Ry(pitch) @ Rx(roll)."""
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r),
+        math.sin(r),
+        math.cos(p),
+        math.sin(p),
+        math.cos(y),
+        math.sin(y),
+    )
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _parse_inertial(link: ET.Element, where: str) -> LinkInertial | None:
+    inertial = link.find("inertial")
+    if inertial is None:
+        return None
+    name = link.get("name", "")
+    mass_elem = inertial.find("mass")
+    if mass_elem is None or mass_elem.get("value") is None:
+        raise RobotError(f"{where}: link '{name}' has <inertial> without <mass value=...>")
+    mass = _floats(mass_elem.get("value"), 1, 0.0, f"{where}: link '{name}' mass")[0]
+    ie = inertial.find("inertia")
+    if ie is None:
+        raise RobotError(f"{where}: link '{name}' has <inertial> without <inertia>")
+    keys = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
+    comp = {k: _attr_float(ie, k, 0.0, f"{where}: link '{name}' inertia") for k in keys}
+    if mass == 0.0 and not any(comp.values()):
+        # Mass 0 with zero inertia is how many real URDFs write a massless frame (a flange, a
+        # tool tip): the same as no <inertial> at all.
+        return None
+    if mass <= 0.0:
+        raise RobotError(f"{where}: link '{name}' has non-positive mass {mass:g} kg")
+    origin = inertial.find("origin")
+    xyz = _floats(
+        origin.get("xyz") if origin is not None else None,
+        3,
+        0.0,
+        f"{where}: link '{name}' inertial xyz",
+    )
+    rpy = _floats(
+        origin.get("rpy") if origin is not None else None,
+        3,
+        0.0,
+        f"{where}: link '{name}' inertial rpy",
+    )
+    inertia = np.array(
+        [
+            [comp["ixx"], comp["ixy"], comp["ixz"]],
+            [comp["ixy"], comp["iyy"], comp["iyz"]],
+            [comp["ixz"], comp["iyz"], comp["izz"]],
+        ]
+    )
+    _check_inertia(inertia, f"{where}: link '{name}'")
+    rot = rpy_to_matrix(rpy)
+    inertia_link_axes = rot @ inertia @ rot.T
+    return LinkInertial(
+        name,
+        mass,
+        xyz,
+        tuple(tuple(float(v) for v in row) for row in inertia_link_axes),
+    )
+
+
+def _check_inertia(inertia: np.ndarray, what: str) -> None:
+    """Physically realisable: positive definite and principal moments obey the triangle inequality."""
+    eig = np.linalg.eigvalsh(inertia)
+    if eig[0] <= 0.0:
+        raise RobotError(
+            f"{what}: inertia is not positive definite (principal moments {np.array2string(eig, precision=4)})"
+        )
+    a, b, c = eig
+    tol = 1e-9 * c
+    if a + b < c - tol:
+        raise RobotError(
+            f"{what}: inertia violates the triangle inequality (principal moments {np.array2string(eig, precision=4)}: "
+            f"{a:.4g} + {b:.4g} < {c:.4g})"
+        )
+
+
+def _package_roots(urdf_dir: Path) -> list[Path]:
+    roots = [Path(p) for p in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if p]
+    roots += [urdf_dir, *urdf_dir.parents]
+    return roots
+
+
+def resolve_mesh_path(filename: str, urdf_dir: Path) -> Path | None:
+    """Resolve package://pkg/rel, file://abs or a relative path; None when not found."""
+    if filename.startswith("package://"):
+        pkg, _, rel = filename[len("package://") :].partition("/")
+        for root in _package_roots(urdf_dir):
+            for candidate in (
+                root / pkg / rel,
+                root / rel if root.name == pkg else None,
+            ):
+                if candidate is not None and candidate.is_file():
+                    return candidate.resolve()
+        return None
+    if filename.startswith("file://"):
+        path = Path(filename[len("file://") :])
+    else:
+        path = Path(filename)
+        if not path.is_absolute():
+            path = urdf_dir / path
+    return path.resolve() if path.is_file() else None
+
+
+def parse_urdf(text: str, path: Path | None = None) -> UrdfModel:
+    """Parse and validate URDF text; raise RobotError with one readable line on bad input."""
+    where = str(path) if path is not None else "URDF"
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as exc:
+        raise RobotError(f"{where}: not valid XML ({exc})") from None
+    if root.tag != "robot":
+        raise RobotError(f"{where}: root element is <{root.tag}>, expected <robot>")
+    urdf_dir = path.parent if path is not None else Path.cwd()
+    notes: list[str] = []
+    meshes: dict[str, str] = {}
+
+    link_names: list[str] = []
+    inertials: list[LinkInertial] = []
+    for link in root.findall("link"):
+        name = link.get("name")
+        if not name:
+            raise RobotError(f"{where}: a <link> has no name")
+        if name in link_names:
+            raise RobotError(f"{where}: link '{name}' is defined twice")
+        link_names.append(name)
+        inertial = _parse_inertial(link, where)
+        if inertial is not None:
+            inertials.append(inertial)
+        dropped = 0
+        for kind in ("visual", "collision"):
+            for index, shape in enumerate(link.findall(kind)):
+                mesh = shape.find("geometry/mesh")
+                if mesh is None:
+                    continue
+                resolved = resolve_mesh_path(mesh.get("filename", ""), urdf_dir)
+                if resolved is not None:
+                    meshes[f"{name}/{kind}/{index}"] = str(resolved)
+                link.remove(shape)
+                dropped += 1
+        if dropped:
+            notes.append(f"link '{name}': dropped {dropped} mesh shape(s) (no physics in fixed-base dynamics)")
+    if not link_names:
+        raise RobotError(f"{where}: no <link> elements")
+
+    joints: list[UrdfJoint] = []
+    children: set[str] = set()
+    for je in root.findall("joint"):
+        name = je.get("name")
+        jtype = je.get("type")
+        if not name:
+            raise RobotError(f"{where}: a <joint> has no name")
+        if any(j.name == name for j in joints):
+            raise RobotError(f"{where}: joint '{name}' is defined twice")
+        if jtype in ("floating", "planar"):
+            raise RobotError(f"{where}: joint '{name}' is {jtype}; only fixed-base robots are supported so far")
+        if jtype not in (*MOVABLE_JOINT_TYPES, "fixed"):
+            raise RobotError(f"{where}: joint '{name}' has unknown type {jtype!r}")
+        if je.find("mimic") is not None:
+            raise RobotError(f"{where}: joint '{name}' uses <mimic>, which the backends cannot express alike")
+        parent = je.find("parent")
+        child = je.find("child")
+        parent_name = parent.get("link") if parent is not None else None
+        child_name = child.get("link") if child is not None else None
+        for role, lname in (("parent", parent_name), ("child", child_name)):
+            if lname not in link_names:
+                raise RobotError(f"{where}: joint '{name}' {role} link {lname!r} is not defined")
+        if child_name in children:
+            raise RobotError(f"{where}: link '{child_name}' is the child of two joints")
+        children.add(child_name)
+        if jtype in MOVABLE_JOINT_TYPES:
+            axis = _floats(
+                je.find("axis").get("xyz") if je.find("axis") is not None else None,
+                3,
+                0.0,
+                f"{where}: joint '{name}' axis",
+            )
+            axis_elem = je.find("axis")
+            if axis_elem is not None:
+                norm = float(np.linalg.norm(axis))
+                if norm < 1e-9:
+                    raise RobotError(f"{where}: joint '{name}' has a zero axis")
+                # PyBullet uses a non-unit axis as given (scaling the joint); MuJoCo and
+                # Pinocchio normalise it. Normalise once, here.
+                axis_elem.set("xyz", " ".join(repr(float(c) / norm) for c in axis))
+        limit = je.find("limit")
+        lower = _attr_float(limit, "lower", 0.0, f"{where}: joint '{name}' limit")
+        upper = _attr_float(limit, "upper", 0.0, f"{where}: joint '{name}' limit")
+        effort = _attr_float(limit, "effort", 0.0, f"{where}: joint '{name}' limit")
+        velocity = _attr_float(limit, "velocity", 0.0, f"{where}: joint '{name}' limit")
+        dyn = je.find("dynamics")
+        damping = _attr_float(dyn, "damping", 0.0, f"{where}: joint '{name}' dynamics")
+        friction = _attr_float(dyn, "friction", 0.0, f"{where}: joint '{name}' dynamics")
+        if damping < 0 or friction < 0:
+            raise RobotError(f"{where}: joint '{name}' has negative damping or friction")
+        if jtype in ("revolute", "prismatic"):
+            if limit is None and jtype == "revolute":
+                raise RobotError(f"{where}: revolute joint '{name}' has no <limit>")
+            if lower > upper:
+                raise RobotError(f"{where}: joint '{name}' has lower limit {lower:g} above upper limit {upper:g}")
+            if lower == upper:
+                # Exporters write lower=upper (often 0 0) for "no limit given". Locking the joint
+                # would silently change the robot; treat it as unlimited and say so.
+                notes.append(f"joint '{name}': equal lower and upper limits ({lower:g}); treated as unlimited")
+                lower, upper = -math.inf, math.inf
+                if jtype == "revolute":
+                    # An unlimited revolute joint is a continuous joint in every engine.
+                    je.set("type", "continuous")
+                    jtype = "continuous"
+        elif jtype == "continuous":
+            lower, upper = -math.inf, math.inf
+        if limit is not None and not math.isfinite(lower):
+            # PyBullet reads lower = upper = 0 on a continuous joint as a joint locked at 0.
+            limit.attrib.pop("lower", None)
+            limit.attrib.pop("upper", None)
+        effort_limit = effort if effort > 0 else math.inf
+        joints.append(
+            UrdfJoint(
+                name,
+                jtype,
+                parent_name,
+                child_name,
+                lower,
+                upper,
+                effort_limit,
+                velocity,
+                damping,
+                friction,
+            )
+        )
+
+    roots = [n for n in link_names if n not in children]
+    if len(roots) != 1:
+        raise RobotError(f"{where}: expected one root link, found {len(roots)}: {', '.join(roots[:5])}")
+    if not any(j.type in MOVABLE_JOINT_TYPES for j in joints):
+        raise RobotError(f"{where}: no movable joints")
+
+    for tag in ("gazebo", "transmission"):
+        for elem in root.findall(tag):
+            root.remove(elem)
+    physics = ET.tostring(root, encoding="unicode")
+    return UrdfModel(
+        root.get("name") or "robot",
+        path,
+        tuple(joints),
+        tuple(inertials),
+        roots[0],
+        physics,
+        meshes,
+        tuple(notes),
+    )
+
+
+def load_urdf(path: str | Path) -> UrdfModel:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise RobotError(f"{path}: no such URDF file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RobotError(f"{path}: cannot read URDF ({exc})") from None
+    return parse_urdf(text, path.resolve())
