@@ -12,7 +12,7 @@ STAMP := $(VENV)/.installed
 ROBOTS := cartpole acrobot panda
 RUNS := runs
 
-.PHONY: help venv test lint format parity pipeline clean
+.PHONY: help venv test lint format parity pipeline clean bench-train
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
@@ -51,3 +51,6 @@ pipeline: parity ## run the default experiment end to end (today: parity)
 
 clean: ## remove run artifacts (keeps .venv)
 	rm -rf $(RUNS)
+
+bench-train: $(STAMP) ## benchmark: raw mujoco.batch vs env stepping, time to success per task
+	$(PY) -m pipeline.bench train --json $(RUNS)/bench/train.json

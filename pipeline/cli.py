@@ -7,11 +7,14 @@ import json
 import sys
 from pathlib import Path
 
+from pipeline.artifacts import StageError
+from pipeline.config import ConfigError
+from pipeline.policy_io import ContractError
 from randomization import ParamError
 from robots import RobotError
 
 # Errors a user can cause: one readable line and exit code 2, never a traceback.
-USER_ERRORS = (RobotError, ParamError)
+USER_ERRORS = (RobotError, ParamError, ConfigError, StageError, ContractError)
 
 
 def _add_robot_args(parser: argparse.ArgumentParser) -> None:
@@ -70,6 +73,24 @@ def cmd_parity(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from pipeline.config import load_config
+    from pipeline.stages.train import train
+
+    config = load_config(args.config)
+    if args.seed is not None:
+        config = dataclasses.replace(config, experiment=dataclasses.replace(config.experiment, seed=args.seed))
+    summary = train(config, args.out, iterations=args.iterations, device=args.device, resume=args.resume)
+    print(
+        f"trained {config.experiment.name}: success {summary['success_rate']:.0%}, "
+        f"normalised score {summary['mean_normalised_score']:.2f}, {summary['iterations']} iterations, "
+        f"{summary['train_wall_time_s']:.0f} s, {summary['steps_per_s']:.0f} steps/s -> {args.out}"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m pipeline",
@@ -93,6 +114,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", type=Path, metavar="PATH", help="also write the table as JSON")
     p.set_defaults(func=cmd_parity)
+
+    p = sub.add_parser("train", help="train a policy with rsl-rl PPO in domain-randomised, batched MuJoCo")
+    p.add_argument(
+        "--config", required=True, type=Path, metavar="FILE", help="experiment config (pipeline/configs/*.toml)"
+    )
+    p.add_argument(
+        "--out", required=True, type=Path, metavar="DIR", help="output folder (must not exist unless --resume)"
+    )
+    p.add_argument("--seed", type=int, help="override experiment.seed")
+    p.add_argument("--iterations", type=int, help="override train.iterations (with --resume: iterations to add)")
+    p.add_argument("--device", choices=("cpu", "cuda"), help="override train.device")
+    p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt and replace DIR when done")
+    p.set_defaults(func=cmd_train)
     return parser
 
 

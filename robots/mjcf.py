@@ -44,6 +44,9 @@ def build_spec(robot: Robot) -> mujoco.MjSpec:
     # Fixed-base robots without a world to touch: contacts (self-collision included) are off in
     # every backend, so geometry carries no physics.
     spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    # A blown-up simulation keeps its NaNs instead of silently restarting from the model's
+    # defaults, so the caller can end that episode as diverged.
+    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
     spec.option.gravity = [0.0, 0.0, -9.81]
     joints = {j.name: j for j in spec.joints}
     # Coulomb friction resolved on the next step's velocity, as in the other backends: MuJoCo's

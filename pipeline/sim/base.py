@@ -92,6 +92,11 @@ class Simulator(ABC):
     def _apply_params(self, params: ParamBatch, env_ids: np.ndarray) -> None:
         """Write the resolved parameters of ``env_ids`` into the engine."""
 
+    def apply_link_forces(self, forces_n: np.ndarray) -> None:
+        """Hold world-frame forces (N, L, 3) at the COM of ``robot.link_names`` for the next
+        ``step`` (pushes); zeros clear them. Backends that cannot raise UnsupportedParamError."""
+        raise UnsupportedParamError(f"the {self.name} backend cannot apply external link forces")
+
     def close(self) -> None:  # noqa: B027 (an optional hook: only PyBullet holds a resource)
         """Release engine resources."""
 

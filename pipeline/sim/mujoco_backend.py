@@ -27,6 +27,7 @@ class MujocoSimulator(Simulator):
         self._qpos = self.batch.bind("qpos")
         self._qvel = self.batch.bind("qvel")
         self._ctrl = self.batch.bind("ctrl")
+        self._xfrc = self.batch.bind("xfrc_applied")
         # Nominal values, so parameters always apply relative to them (never compounding).
         self._nominal = {
             "body_mass": m.body_mass.copy(),
@@ -49,11 +50,16 @@ class MujocoSimulator(Simulator):
         self._qpos[np.ix_(ids, self._qpos_adr)] = state.joint_pos
         self._qvel[np.ix_(ids, self._dof_adr)] = state.joint_vel
         self._ctrl[ids] = 0.0
+        self._xfrc[ids] = 0.0
         self.batch.forward(ids)
 
     def step(self, command: np.ndarray, n_substeps: int | None = None) -> None:
         self._ctrl[:, self._act_ids] = self._check_command(command)
         self.batch.step(nstep=n_substeps or self.robot.decimation)
+
+    def apply_link_forces(self, forces_n: np.ndarray) -> None:
+        # xfrc_applied acts at the body's centre of mass, in the world frame: what a push is.
+        self._xfrc[:, self._body_ids, :3] = forces_n
 
     def state(self) -> JointState:
         return JointState(self._qpos[:, self._qpos_adr].copy(), self._qvel[:, self._dof_adr].copy())

@@ -1,0 +1,208 @@
+"""Experiment configuration: frozen dataclasses, loaded strictly from TOML.
+
+Unknown keys and values of the wrong type are errors naming the dotted key. Variants are built with
+``dataclasses.replace``; runtime objects are built from the config, never stored in it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+class ConfigError(ValueError):
+    """A config file that cannot be used; the message names the dotted key."""
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    name: str
+    """Experiment name, used in reports and output folders."""
+    task: str
+    """Task name (see pipeline.tasks.TASKS)."""
+    robot: str
+    """Registered robot name."""
+    seed: int = 1
+    """Seed for environment randomness and network initialisation."""
+
+
+@dataclass(frozen=True)
+class RandomizationConfig:
+    preset: str = "none"
+    """Domain randomisation preset: none, low, medium or high."""
+    ranges: dict = field(default_factory=dict)
+    """Per-field overrides of the preset: name = [low, high] (see randomization.distributions)."""
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    num_envs: int = 1024
+    """Environments stepped together in one mujoco.batch.Batch."""
+    threads: int = 0
+    """MuJoCo batch threads (0: all cores)."""
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    actor_hidden_dims: list = field(default_factory=lambda: [64, 64])
+    critic_hidden_dims: list = field(default_factory=lambda: [64, 64])
+    activation: str = "elu"
+    init_std: float = 1.0
+    """Initial action standard deviation (normalised action units)."""
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    num_steps_per_env: int = 24
+    learning_rate: float = 1e-3
+    num_learning_epochs: int = 5
+    num_mini_batches: int = 4
+    gamma: float = 0.99
+    lam: float = 0.95
+    entropy_coef: float = 0.005
+    clip_param: float = 0.2
+    desired_kl: float = 0.01
+    max_grad_norm: float = 1.0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    iterations: int = 100
+    """PPO iterations."""
+    device: str = "cpu"
+    """Torch device for learning: cpu or cuda."""
+    eval_episodes: int = 100
+    """Episodes of the final deterministic evaluation in the training domain."""
+    eval_interval: int = 10
+    """Iterations between quick evaluations (for time-to-threshold); 0 disables them."""
+    success_threshold: float = 0.9
+    """Success rate the benchmark reports the time to."""
+    save_interval: int = 50
+    """Iterations between checkpoints."""
+
+
+@dataclass(frozen=True)
+class Config:
+    experiment: ExperimentConfig
+    randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _check_type(value, annotation, key: str):
+    origin = typing.get_origin(annotation) or annotation
+    if origin in (int,) and (not isinstance(value, int) or isinstance(value, bool)):
+        raise ConfigError(f"{key}: expected an integer, got {value!r}")
+    if origin is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
+        return float(value)
+    if origin is str and not isinstance(value, str):
+        raise ConfigError(f"{key}: expected a string, got {value!r}")
+    if origin is bool and not isinstance(value, bool):
+        raise ConfigError(f"{key}: expected true or false, got {value!r}")
+    if origin is list and not isinstance(value, list):
+        raise ConfigError(f"{key}: expected a list, got {value!r}")
+    if origin is dict and not isinstance(value, dict):
+        raise ConfigError(f"{key}: expected a table, got {value!r}")
+    return value
+
+
+def from_dict(cls, data: dict, prefix: str = ""):
+    """Build dataclass ``cls`` from a table, strictly."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected a table")
+    hints = typing.get_type_hints(cls)
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in names:
+            raise ConfigError(f"{prefix}{key}: unknown key (known: {', '.join(names)})")
+    kwargs = {}
+    for name, f in names.items():
+        key = f"{prefix}{name}"
+        if name not in data:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise ConfigError(f"{key}: missing")
+            continue
+        annotation = hints[name]
+        if dataclasses.is_dataclass(annotation):
+            kwargs[name] = from_dict(annotation, data[name], f"{key}.")
+        elif isinstance(annotation, types.UnionType):
+            kwargs[name] = data[name]
+        else:
+            kwargs[name] = _check_type(data[name], annotation, key)
+    return cls(**kwargs)
+
+
+def validate(config: Config) -> Config:
+    from pipeline.tasks import TASKS
+    from randomization.distributions import resolve
+
+    import robots
+
+    e = config.experiment
+    if e.task not in TASKS:
+        raise ConfigError(f"experiment.task: unknown task {e.task!r} (choose from {', '.join(TASKS)})")
+    if e.robot not in robots.available():
+        raise ConfigError(f"experiment.robot: unknown robot {e.robot!r} (choose from {', '.join(robots.available())})")
+    if TASKS[e.task].robot_name != e.robot:
+        raise ConfigError(f"experiment.robot: task {e.task!r} is written for robot {TASKS[e.task].robot_name!r}")
+    positive = {
+        "env.num_envs": config.env.num_envs,
+        "train.iterations": config.train.iterations,
+        "train.eval_episodes": config.train.eval_episodes,
+        "ppo.num_steps_per_env": config.ppo.num_steps_per_env,
+        "ppo.num_learning_epochs": config.ppo.num_learning_epochs,
+        "ppo.num_mini_batches": config.ppo.num_mini_batches,
+        "ppo.learning_rate": config.ppo.learning_rate,
+        "policy.init_std": config.policy.init_std,
+        "train.save_interval": config.train.save_interval,
+    }
+    for key, value in positive.items():
+        if value <= 0:
+            raise ConfigError(f"{key}: must be positive, got {value}")
+    for key, value in {
+        "ppo.gamma": config.ppo.gamma,
+        "ppo.lam": config.ppo.lam,
+        "train.success_threshold": config.train.success_threshold,
+    }.items():
+        if not 0 < value <= 1:
+            raise ConfigError(f"{key}: must be in (0, 1], got {value}")
+    if config.env.threads < 0 or config.train.eval_interval < 0:
+        raise ConfigError("env.threads and train.eval_interval must be >= 0")
+    if config.train.device not in ("cpu", "cuda") and not config.train.device.startswith("cuda:"):
+        raise ConfigError(f"train.device: expected cpu or cuda, got {config.train.device!r}")
+    if config.policy.activation not in ("elu", "relu", "tanh", "selu", "lrelu", "sigmoid"):
+        raise ConfigError(f"policy.activation: unknown activation {config.policy.activation!r}")
+    for key, dims in {
+        "policy.actor_hidden_dims": config.policy.actor_hidden_dims,
+        "policy.critic_hidden_dims": config.policy.critic_hidden_dims,
+    }.items():
+        if not dims or not all(isinstance(d, int) and not isinstance(d, bool) and d > 0 for d in dims):
+            raise ConfigError(f"{key}: expected a list of positive integers, got {dims!r}")
+    resolve(config.randomization.preset, config.randomization.ranges)  # raises ParamError naming the key
+    return config
+
+
+def load_config(path: str | Path) -> Config:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    try:
+        return validate(from_dict(Config, data))
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None

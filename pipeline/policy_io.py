@@ -1,0 +1,141 @@
+"""The observation/action contract: written once, saved beside the policy as ``policy.json``,
+and the only thing an evaluator reads to drive the policy in another engine.
+
+Observation vector = concatenation, in contract order, of (raw term + noise + bias) * scale.
+Command = offset + scale * clip(action, -clip, clip): joint torques (torque robots) or PD
+position targets (PD robots), per actuated joint in contract order.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+CONTRACT_VERSION = 1
+
+
+class ContractError(ValueError):
+    """A policy contract that does not match, or cannot be read; the message names the mismatch."""
+
+
+@dataclass(frozen=True)
+class ObsTerm:
+    name: str
+    size: int
+    scale: tuple[float, ...]
+    """Multiplies the raw value (per element), so the network sees O(1) inputs."""
+    noise_std: tuple[float, ...]
+    """Sensor noise in raw units at DR obs_noise_scale 1 (per element)."""
+
+
+@dataclass(frozen=True)
+class PolicyContract:
+    robot: str
+    task: str
+    joint_names: tuple[str, ...]
+    actuated: tuple[str, ...]
+    actuator_kind: str
+    timestep_s: float
+    decimation: int
+    episode_steps: int
+    """Control steps per episode."""
+    default_pose: tuple[float, ...]
+    observation: tuple[ObsTerm, ...]
+    action_scale: tuple[float, ...]
+    action_offset: tuple[float, ...]
+    action_clip: float
+
+    @property
+    def obs_dim(self) -> int:
+        return sum(t.size for t in self.observation)
+
+    @property
+    def num_actions(self) -> int:
+        return len(self.actuated)
+
+    @property
+    def control_dt_s(self) -> float:
+        return self.timestep_s * self.decimation
+
+    def noise_std(self) -> np.ndarray:
+        return np.concatenate([np.asarray(t.noise_std, dtype=np.float64) for t in self.observation])
+
+    def scale(self) -> np.ndarray:
+        return np.concatenate([np.asarray(t.scale, dtype=np.float64) for t in self.observation])
+
+    def assemble(self, terms: dict[str, np.ndarray], perturbation: np.ndarray | None = None) -> np.ndarray:
+        """(N, obs_dim) observation from raw terms (N, size) each; perturbation (N, obs_dim) is
+        added in raw units before scaling (sensor noise and bias)."""
+        missing = [t.name for t in self.observation if t.name not in terms]
+        if missing:
+            raise ContractError(f"observation terms missing: {', '.join(missing)}")
+        raw = np.concatenate([terms[t.name].reshape(-1, t.size) for t in self.observation], axis=1)
+        if perturbation is not None:
+            raw = raw + perturbation
+        return raw * self.scale()
+
+    def command(self, action: np.ndarray) -> np.ndarray:
+        clipped = np.clip(action, -self.action_clip, self.action_clip)
+        return np.asarray(self.action_offset) + np.asarray(self.action_scale) * clipped
+
+    def check_robot(self, robot) -> None:
+        """Refuse a robot this policy was not made for, naming the mismatch."""
+        if tuple(robot.joint_names) != self.joint_names:
+            raise ContractError(
+                f"policy joints {list(self.joint_names)} do not match robot '{robot.name}' joints {list(robot.joint_names)}"
+            )
+        if tuple(robot.actuated) != self.actuated:
+            raise ContractError(
+                f"policy actuates {list(self.actuated)}, robot '{robot.name}' actuates {list(robot.actuated)}"
+            )
+        if robot.actuator_kind != self.actuator_kind:
+            raise ContractError(
+                f"policy expects {self.actuator_kind} actuators, robot '{robot.name}' has {robot.actuator_kind}"
+            )
+        if robot.timestep_s != self.timestep_s or robot.decimation != self.decimation:
+            raise ContractError(
+                f"policy runs at dt {self.timestep_s} s x {self.decimation}, robot '{robot.name}' at {robot.timestep_s} s x {robot.decimation}"
+            )
+
+    def to_json(self) -> str:
+        data = asdict(self)
+        data["version"] = CONTRACT_VERSION
+        data["obs_dim"] = self.obs_dim
+        return json.dumps(data, indent=2)
+
+    @classmethod
+    def from_json(cls, text: str, where: str = "policy.json") -> PolicyContract:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ContractError(f"{where}: not valid JSON ({exc})") from None
+        if not isinstance(data, dict) or data.get("version") != CONTRACT_VERSION:
+            raise ContractError(f"{where}: not a policy contract of version {CONTRACT_VERSION}")
+        try:
+            obs_dim = data.pop("obs_dim")
+            data.pop("version")
+            data["observation"] = tuple(
+                ObsTerm(t["name"], int(t["size"]), tuple(t["scale"]), tuple(t["noise_std"]))
+                for t in data["observation"]
+            )
+            for key in ("joint_names", "actuated", "default_pose", "action_scale", "action_offset"):
+                data[key] = tuple(data[key])
+            contract = cls(**data)
+        except (KeyError, TypeError) as exc:
+            raise ContractError(f"{where}: malformed contract ({exc})") from None
+        if contract.obs_dim != obs_dim:
+            raise ContractError(f"{where}: obs_dim {obs_dim} does not match its terms ({contract.obs_dim})")
+        return contract
+
+    def save(self, path: Path) -> None:
+        path.write_text(self.to_json())
+
+    @classmethod
+    def load(cls, path: Path) -> PolicyContract:
+        try:
+            return cls.from_json(path.read_text(), str(path))
+        except FileNotFoundError:
+            raise ContractError(f"{path}: no such policy contract") from None

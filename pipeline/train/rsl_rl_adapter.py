@@ -1,0 +1,98 @@
+"""The one place that speaks rsl-rl (5.5.1): its VecEnv interface and its runner config schema.
+
+rsl-rl's config schema changed across versions and the runner writes into the dict it is given,
+so ``runner_config`` builds a fresh dict for every runner from our frozen config.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from rsl_rl.env import VecEnv
+from tensordict import TensorDict
+
+from pipeline.config import Config
+from pipeline.train.env import StepResult, TaskEnv
+
+
+class RslRlVecEnv(VecEnv):
+    """rsl-rl's VecEnv over a TaskEnv: TensorDict groups 'policy' (actor) and 'critic' (privileged),
+    rewards of shape (N,), time_outs for bootstrapping, episode statistics in extras['log']."""
+
+    def __init__(self, env: TaskEnv, device: str = "cpu"):
+        self.env = env
+        self.num_envs = env.n
+        self.num_actions = env.contract.num_actions
+        self.max_episode_length = env.task.episode_steps
+        self.device = device
+        self.cfg = {"task": env.task.name}
+        self.episode_length_buf = torch.zeros(self.num_envs, dtype=torch.long, device=device)
+        self.finished: list[dict[str, np.ndarray]] = []
+        """Episode statistics since the caller last drained this list."""
+        self._obs = self._to_tensordict(*env.observe())
+
+    def _to_tensordict(self, obs: np.ndarray, privileged: np.ndarray) -> TensorDict:
+        return TensorDict(
+            {
+                "policy": torch.as_tensor(obs, dtype=torch.float32, device=self.device),
+                "critic": torch.as_tensor(privileged, dtype=torch.float32, device=self.device),
+            },
+            batch_size=[self.num_envs],
+            device=self.device,
+        )
+
+    def get_observations(self) -> TensorDict:
+        return self._obs
+
+    def step(self, actions: torch.Tensor):
+        result: StepResult = self.env.step(actions.detach().cpu().numpy().astype(np.float64))
+        self._obs = self._to_tensordict(result.obs, result.privileged)
+        self.episode_length_buf = torch.as_tensor(self.env.step_count, device=self.device)
+        rewards = torch.as_tensor(result.reward, dtype=torch.float32, device=self.device)
+        dones = torch.as_tensor(result.terminated | result.time_out, dtype=torch.long, device=self.device)
+        extras = {"time_outs": torch.as_tensor(result.time_out, dtype=torch.float32, device=self.device), "log": {}}
+        if len(result.episodes["return"]):
+            self.finished.append(result.episodes)
+            extras["log"] = {
+                "/episode/return": float(np.mean(result.episodes["return"])),
+                "/episode/success": float(np.mean(result.episodes["success"])),
+            }
+        return self._obs, rewards, dones, extras
+
+
+def runner_config(config: Config) -> dict:
+    """A fresh rsl-rl 5.5.1 OnPolicyRunner config (the runner mutates the dict it is given)."""
+    p, ppo = config.policy, config.ppo
+    return {
+        "num_steps_per_env": ppo.num_steps_per_env,
+        "save_interval": config.train.save_interval,
+        "obs_groups": {"actor": ["policy"], "critic": ["critic"]},
+        "algorithm": {
+            "class_name": "PPO",
+            "num_learning_epochs": ppo.num_learning_epochs,
+            "num_mini_batches": ppo.num_mini_batches,
+            "learning_rate": ppo.learning_rate,
+            "schedule": "adaptive",
+            "desired_kl": ppo.desired_kl,
+            "gamma": ppo.gamma,
+            "lam": ppo.lam,
+            "entropy_coef": ppo.entropy_coef,
+            "clip_param": ppo.clip_param,
+            "max_grad_norm": ppo.max_grad_norm,
+            "value_loss_coef": 1.0,
+            "use_clipped_value_loss": True,
+        },
+        "actor": {
+            "class_name": "MLPModel",
+            "hidden_dims": list(p.actor_hidden_dims),
+            "activation": p.activation,
+            "obs_normalization": True,
+            "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": p.init_std, "std_type": "scalar"},
+        },
+        "critic": {
+            "class_name": "MLPModel",
+            "hidden_dims": list(p.critic_hidden_dims),
+            "activation": p.activation,
+            "obs_normalization": True,
+        },
+    }

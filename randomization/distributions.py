@@ -1,0 +1,259 @@
+"""Domain-randomisation distributions: uniform ranges, sampled with an explicit ``np.random.Generator``.
+
+A ``DomainRandomization`` holds one ``Range`` per randomised quantity. The physical ones are
+sampled into a ``ParamBatch`` (relative to nominal, so they never compound); the rest (latency,
+observation noise and bias, pushes) are read by the environment wrappers that apply them.
+
+Draw order (fixed, so one seed gives the same samples): ``sample_params`` draws every
+ParamBatch field, always, in ``PARAM_FIELDS`` order -- link_mass_scale (n, L),
+link_com_offset_m (n, L, 3), link_inertia_scale (n, L), joint_damping_delta (n, J),
+joint_friction_delta (n, J), joint_armature_delta (n, J), pd_gain_scale (n, A),
+torque_limit_scale (n, A) -- each as one ``rng.uniform`` call in C order. A neutral range still
+draws, so narrowing or widening one range never shifts the samples of the others.
+``sample_latency`` is one ``rng.integers`` call of shape (n,).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from randomization.params import PARAM_FIELDS, ParamBatch, ParamError
+
+if TYPE_CHECKING:
+    from robots import Robot
+
+
+@dataclass(frozen=True)
+class Range:
+    """A closed interval [low, high]; sampled uniformly."""
+
+    low: float
+    high: float
+
+    def validate(
+        self,
+        key: str,
+        *,
+        min_value: float | None = None,
+        max_value: float | None = None,
+        positive: bool = False,
+        integer: bool = False,
+    ) -> None:
+        """Raise ParamError naming ``key`` unless finite, low <= high and within the given bounds."""
+        low, high = self.low, self.high
+        if not all(isinstance(v, (int, float, np.integer, np.floating)) and math.isfinite(v) for v in (low, high)):
+            raise ParamError(f"{key}: low and high must be finite, got [{low}, {high}]")
+        if integer and not (float(low).is_integer() and float(high).is_integer()):
+            raise ParamError(f"{key}: low and high must be integers, got [{low}, {high}]")
+        if low > high:
+            raise ParamError(f"{key}: low {low:g} is above high {high:g}")
+        if positive and low <= 0:
+            raise ParamError(f"{key}: low {low:g} must be > 0")
+        if min_value is not None and low < min_value:
+            raise ParamError(f"{key}: low {low:g} must be >= {min_value:g}")
+        if max_value is not None and high > max_value:
+            raise ParamError(f"{key}: high {high:g} must be <= {max_value:g}")
+
+    def sample(self, rng: np.random.Generator, shape: int | tuple[int, ...]) -> np.ndarray:
+        """Uniform draws in [low, high] (exactly low when low == high), float64."""
+        return rng.uniform(self.low, self.high, size=shape)
+
+    def scaled(self, factor: float, neutral: float) -> Range:
+        """The range widened (factor > 1) or narrowed about ``neutral``."""
+        return Range(neutral + factor * (self.low - neutral), neutral + factor * (self.high - neutral))
+
+
+_ONE = Range(1.0, 1.0)
+_ZERO = Range(0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class DomainRandomization:
+    """Uniform ranges for every randomised quantity; the defaults randomise nothing."""
+
+    link_mass_scale: Range = _ONE
+    """Factor on each link's nominal mass (rotational inertia follows it); > 0."""
+    link_com_offset_m: Range = _ZERO
+    """Metres added to each link's COM, each axis drawn independently from [low, high]; may be negative."""
+    link_inertia_scale: Range = _ONE
+    """Additional factor on each link's rotational inertia about its COM; > 0."""
+    joint_damping_delta: Range = _ZERO
+    """Viscous damping added to each joint's nominal, N·m·s/rad (N·s/m for prismatic); >= 0."""
+    joint_friction_delta: Range = _ZERO
+    """Coulomb friction added to each joint's nominal, N·m (N for prismatic); >= 0."""
+    joint_armature_delta: Range = _ZERO
+    """Rotor inertia added to each joint, kg·m² (kg for prismatic); >= 0."""
+    pd_gain_scale: Range = _ONE
+    """Factor on kp and kd of each actuated joint; > 0."""
+    torque_limit_scale: Range = _ONE
+    """Factor on each actuated joint's torque limit; > 0."""
+    action_latency_steps: Range = _ZERO
+    """Delay of the applied action, in whole control steps, per episode; integers >= 0."""
+    obs_noise_scale: Range = _ZERO
+    """Multiplier on each observation term's noise std (0: no noise), per episode; >= 0."""
+    obs_bias_scale: Range = _ZERO
+    """Multiplier on each observation term's noise std giving a per-episode constant bias; >= 0."""
+    push_force_n: Range = _ZERO
+    """Magnitude of a random horizontal + vertical force impulse on a random link, N; >= 0."""
+    push_probability: Range = _ZERO
+    """Probability of a push at each control step; in [0, 1]."""
+
+    def validate(self, where: str = "randomization") -> DomainRandomization:
+        """Raise ParamError naming ``where.<field>`` for any impossible range; returns self."""
+        for f in fields(self):
+            r = getattr(self, f.name)
+            key = f"{where}.{f.name}"
+            if not isinstance(r, Range):
+                raise ParamError(f"{key}: expected a Range, got {r!r}")
+            r.validate(key, **_CONSTRAINTS[f.name])
+        return self
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {f.name: [getattr(self, f.name).low, getattr(self, f.name).high] for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "randomization") -> DomainRandomization:
+        """From ``{field: [low, high]}`` or ``{field: x}`` (meaning [x, x]); absent fields stay neutral."""
+        return cls(**_parse_ranges(data, where)).validate(where)
+
+    def sample_params(self, robot: Robot, n: int, rng: np.random.Generator) -> ParamBatch:
+        """Fresh per-env, per-link / per-joint independent draws; see the module docstring for the order."""
+        self.validate()
+        batch = ParamBatch.nominal(robot, n)
+        for name in PARAM_FIELDS:
+            array = getattr(batch, name)
+            array[...] = getattr(self, name).sample(rng, array.shape)
+        batch.validate(robot)
+        return batch
+
+    def sample_latency(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """(n,) int64 control-step latencies, uniform over the integers in [low, high] inclusive."""
+        r = self.action_latency_steps
+        r.validate("randomization.action_latency_steps", **_CONSTRAINTS["action_latency_steps"])
+        return rng.integers(int(r.low), int(r.high), size=n, dtype=np.int64, endpoint=True)
+
+    def scaled(self, factor: float) -> DomainRandomization:
+        """Every range scaled about its neutral value (1 for scales, 0 otherwise) by ``factor``.
+
+        Latency bounds are rounded to whole steps and the push probability clipped to [0, 1];
+        the result is validated (a factor that pushes a scale to <= 0 raises ParamError).
+        """
+        if isinstance(factor, bool) or not isinstance(factor, (int, float)) or not math.isfinite(factor) or factor < 0:
+            raise ParamError(f"randomization.scale: factor must be a finite number >= 0, got {factor!r}")
+        out = {}
+        for f in fields(self):
+            r = getattr(self, f.name).scaled(factor, _NEUTRAL[f.name])
+            if f.name == "action_latency_steps":
+                r = Range(float(math.floor(r.low + 0.5)), float(math.floor(r.high + 0.5)))
+            elif f.name == "push_probability":
+                r = Range(min(max(r.low, 0.0), 1.0), min(max(r.high, 0.0), 1.0))
+            out[f.name] = r
+        return DomainRandomization(**out).validate()
+
+
+_SCALES = ("link_mass_scale", "link_inertia_scale", "pd_gain_scale", "torque_limit_scale")
+_NEUTRAL = {f.name: 1.0 if f.name in _SCALES else 0.0 for f in fields(DomainRandomization)}
+_CONSTRAINTS: dict[str, dict] = {
+    **{name: {"positive": True} for name in _SCALES},
+    "link_com_offset_m": {},
+    **{
+        name: {"min_value": 0.0}
+        for name in (
+            "joint_damping_delta",
+            "joint_friction_delta",
+            "joint_armature_delta",
+            "obs_noise_scale",
+            "obs_bias_scale",
+            "push_force_n",
+        )
+    },
+    "action_latency_steps": {"min_value": 0.0, "integer": True},
+    "push_probability": {"min_value": 0.0, "max_value": 1.0},
+}
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _parse_ranges(data: object, where: str) -> dict[str, Range]:
+    if not isinstance(data, dict):
+        raise ParamError(f"{where}: expected a table of field = [low, high], got {data!r}")
+    out = {}
+    for name, value in data.items():
+        key = f"{where}.{name}"
+        if name not in _NEUTRAL:
+            raise ParamError(f"{key}: unknown key (known: {', '.join(_NEUTRAL)})")
+        if _is_number(value):
+            out[name] = Range(float(value), float(value))
+        elif isinstance(value, (list, tuple)) and len(value) == 2 and all(_is_number(v) for v in value):
+            out[name] = Range(float(value[0]), float(value[1]))
+        else:
+            raise ParamError(f"{key}: expected [low, high] or a single number, got {value!r}")
+    return out
+
+
+def _preset(**ranges: tuple[float, float]) -> DomainRandomization:
+    return DomainRandomization(**{k: Range(float(lo), float(hi)) for k, (lo, hi) in ranges.items()}).validate()
+
+
+PRESETS: dict[str, DomainRandomization] = {
+    "none": DomainRandomization(),
+    "low": _preset(
+        link_mass_scale=(0.9, 1.1),
+        link_com_offset_m=(-0.005, 0.005),
+        link_inertia_scale=(0.9, 1.1),
+        joint_damping_delta=(0.0, 0.02),
+        joint_friction_delta=(0.0, 0.02),
+        joint_armature_delta=(0.0, 0.005),
+        pd_gain_scale=(0.9, 1.1),
+        torque_limit_scale=(0.95, 1.05),
+        action_latency_steps=(0, 1),
+        obs_noise_scale=(0.5, 1.0),
+        obs_bias_scale=(0.0, 0.5),
+        push_force_n=(0.0, 5.0),
+        push_probability=(0.0, 0.02),
+    ),
+    "medium": _preset(
+        link_mass_scale=(0.8, 1.2),
+        link_com_offset_m=(-0.01, 0.01),
+        link_inertia_scale=(0.8, 1.2),
+        joint_damping_delta=(0.0, 0.04),
+        joint_friction_delta=(0.0, 0.04),
+        joint_armature_delta=(0.0, 0.01),
+        pd_gain_scale=(0.8, 1.2),
+        torque_limit_scale=(0.9, 1.1),
+        action_latency_steps=(0, 2),
+        obs_noise_scale=(0.5, 1.5),
+        obs_bias_scale=(0.0, 1.0),
+        push_force_n=(0.0, 10.0),
+        push_probability=(0.0, 0.04),
+    ),
+    "high": _preset(
+        link_mass_scale=(0.7, 1.3),
+        link_com_offset_m=(-0.015, 0.015),
+        link_inertia_scale=(0.7, 1.3),
+        joint_damping_delta=(0.0, 0.06),
+        joint_friction_delta=(0.0, 0.06),
+        joint_armature_delta=(0.0, 0.015),
+        pd_gain_scale=(0.7, 1.3),
+        torque_limit_scale=(0.85, 1.15),
+        action_latency_steps=(0, 3),
+        obs_noise_scale=(0.5, 2.0),
+        obs_bias_scale=(0.0, 1.5),
+        push_force_n=(0.0, 15.0),
+        push_probability=(0.0, 0.06),
+    ),
+}
+"""Named DR levels: "low" is roughly the spread of a well-identified robot; "medium" doubles it, "high" triples it."""
+
+
+def resolve(preset: str, overrides: dict | None = None) -> DomainRandomization:
+    """A preset with ``overrides`` (``{field: [low, high] | x}``) replacing its ranges, validated."""
+    if preset not in PRESETS:
+        raise ParamError(f"randomization.preset: unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+    return replace(PRESETS[preset], **_parse_ranges(overrides or {}, "randomization")).validate()

@@ -1,0 +1,300 @@
+"""Train stage: the rsl-rl adapter contract, exports, the contract file, DR resampling,
+determinism and refusal of bad configs."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+import robots
+from pipeline.config import ConfigError, load_config
+from pipeline.policy_io import ContractError, PolicyContract
+from pipeline.sim import make_simulator
+from pipeline.stages.train import train
+from pipeline.tasks import TASKS, make_task
+from pipeline.train.env import TaskEnv
+from pipeline.train.rsl_rl_adapter import RslRlVecEnv, runner_config
+from randomization import ParamError
+from randomization.distributions import PRESETS, resolve
+from robots.kinematics import PointKinematics
+
+CONFIGS = Path(__file__).resolve().parent.parent / "pipeline" / "configs"
+
+
+def tiny(name: str = "cartpole", **train_overrides):
+    config = load_config(CONFIGS / f"{name}.toml")
+    return dataclasses.replace(
+        config,
+        env=dataclasses.replace(config.env, num_envs=32),
+        ppo=dataclasses.replace(config.ppo, num_steps_per_env=8),
+        train=dataclasses.replace(config.train, eval_episodes=8, eval_interval=0, **train_overrides),
+    )
+
+
+def _runner(config):
+    from rsl_rl.runners import OnPolicyRunner
+
+    robot = robots.load(config.experiment.robot)
+    task = make_task(config.experiment.task, robot)
+    env = TaskEnv(task, make_simulator("mujoco", robot, config.env.num_envs), resolve("low"), seed=0)
+    venv = RslRlVecEnv(env)
+    with contextlib.redirect_stdout(io.StringIO()):
+        runner = OnPolicyRunner(venv, runner_config(config), log_dir=None, device="cpu")
+    return venv, runner
+
+
+@pytest.mark.parametrize("name", ["cartpole", "acrobot", "panda"])
+def test_adapter_meets_the_rsl_rl_contract(name):
+    config = tiny(name)
+    venv, runner = _runner(config)
+    obs = venv.get_observations()
+    assert obs.batch_size == torch.Size([32]) and set(obs.keys()) == {"policy", "critic"}
+    assert obs["policy"].shape == (32, venv.env.contract.obs_dim) and obs["critic"].shape[1] > obs["policy"].shape[1]
+    _, rewards, dones, extras = venv.step(torch.zeros(32, venv.num_actions))
+    assert rewards.shape == (32,) and dones.shape == (32,) and extras["time_outs"].shape == (32,)
+    before = [p.detach().clone() for p in runner.alg.get_policy().parameters()]
+    runner.learn(2)
+    after = list(runner.alg.get_policy().parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(before, after, strict=True))
+
+
+def test_runner_config_is_fresh_each_time():
+    config = tiny()
+    first = runner_config(config)
+    first["algorithm"]["learning_rate"] = 123.0
+    assert runner_config(config)["algorithm"]["learning_rate"] == config.ppo.learning_rate
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "cartpole"
+    summary = train(tiny(iterations=3), out, progress=False)
+    return out, summary
+
+
+def test_train_writes_the_policy_folder(trained):
+    out, summary = trained
+    for name in (
+        "policy.pt",
+        "policy.onnx",
+        "policy.json",
+        "checkpoint.pt",
+        "train_log.parquet",
+        "config.json",
+        "manifest.json",
+        "summary.json",
+    ):
+        assert (out / name).is_file(), name
+    assert list((out / "tensorboard").iterdir())
+    log = pd.read_parquet(out / "train_log.parquet")
+    assert list(log["iteration"]) == [0, 1, 2]
+    saved = json.loads((out / "summary.json").read_text())
+    assert saved == summary and 0.0 <= saved["success_rate"] <= 1.0 and saved["iterations"] == 3
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["seeds"]["experiment"] == 1 and manifest["packages"]["mujoco"] == "4.0.1"
+    assert not list(out.parent.glob(".*tmp*"))
+
+
+def test_exported_torchscript_equals_the_eager_policy(trained):
+    out, _ = trained
+    config = tiny(iterations=3)
+    venv, runner = _runner(config)
+    runner.load(str(out / "checkpoint.pt"))
+    obs = venv.get_observations()
+    eager = runner.alg.get_policy()(obs)
+    jit = torch.jit.load(str(out / "policy.pt"))
+    torch.testing.assert_close(jit(obs["policy"]), eager, rtol=0, atol=1e-6)
+
+
+def test_policy_json_round_trips(trained):
+    out, _ = trained
+    contract = PolicyContract.load(out / "policy.json")
+    assert PolicyContract.from_json(contract.to_json()) == contract
+    assert contract == make_task("cartpole_swingup", robots.load("cartpole")).contract()
+    contract.check_robot(robots.load("cartpole"))
+    with pytest.raises(ContractError, match="policy joints"):
+        contract.check_robot(robots.load("acrobot"))
+
+
+def test_truncated_contract_is_a_clear_error(tmp_path):
+    path = tmp_path / "policy.json"
+    path.write_text('{"version": 1, "robot": "cart')
+    with pytest.raises(ContractError, match="not valid JSON"):
+        PolicyContract.load(path)
+
+
+def test_same_seed_gives_bit_identical_weights(tmp_path):
+    a = train(tiny(iterations=2), tmp_path / "a", progress=False)
+    b = train(tiny(iterations=2), tmp_path / "b", progress=False)
+    wa = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)["actor_state_dict"]
+    wb = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["actor_state_dict"]
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert a["mean_return"] == b["mean_return"]
+    other = train(
+        dataclasses.replace(tiny(iterations=2), experiment=dataclasses.replace(tiny().experiment, seed=2)),
+        tmp_path / "c",
+        progress=False,
+    )
+    wc = torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=False)["actor_state_dict"]
+    assert any(not torch.equal(wa[k], wc[k]) for k in wa)
+    assert other is not None
+
+
+def test_resume_continues_the_iteration_count(tmp_path):
+    out = tmp_path / "run"
+    train(tiny(iterations=2), out, progress=False)
+    summary = train(tiny(iterations=2), out, iterations=1, resume=True, progress=False)
+    assert summary["iterations"] == 3
+    assert list(pd.read_parquet(out / "train_log.parquet")["iteration"]) == [0, 1, 2]
+
+
+def test_interrupted_training_leaves_nothing(tmp_path, monkeypatch):
+    from pipeline.train import rsl_rl_adapter
+
+    calls = {"n": 0}
+    original = rsl_rl_adapter.RslRlVecEnv.step
+
+    def interrupt(self, actions):
+        calls["n"] += 1
+        if calls["n"] > 12:
+            raise KeyboardInterrupt
+        return original(self, actions)
+
+    monkeypatch.setattr(rsl_rl_adapter.RslRlVecEnv, "step", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny(iterations=5), tmp_path / "run", progress=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_short_cartpole_run_improves_the_return(tmp_path):
+    config = load_config(CONFIGS / "cartpole.toml")
+    config = dataclasses.replace(
+        config,
+        env=dataclasses.replace(config.env, num_envs=256),
+        train=dataclasses.replace(config.train, eval_episodes=16, eval_interval=0),
+    )
+    train(config, tmp_path / "run", iterations=15, progress=False)
+    log = pd.read_parquet(tmp_path / "run" / "train_log.parquet")
+    early, late = log["mean_episode_return"].iloc[1:4].mean(), log["mean_episode_return"].iloc[-3:].mean()
+    assert late > 1.5 * early
+
+
+def test_dr_resampling_changes_engine_fields_within_range_and_never_compounds():
+    robot = robots.load("panda")
+    dr = PRESETS["high"]
+    sim = make_simulator("mujoco", robot, 8)
+    env = TaskEnv(make_task("panda_reach", robot), sim, dr, seed=3)
+    body = sim.model.body("panda_link3").id
+    nominal = sim.model.body_mass[body]
+    seen = []
+    for _ in range(4):
+        env.reset(np.arange(8))
+        masses = np.array([sim.engine_model(i).body_mass[body] for i in range(8)])
+        ratio = masses / nominal
+        assert np.all(ratio >= dr.link_mass_scale.low - 1e-12) and np.all(ratio <= dr.link_mass_scale.high + 1e-12)
+        assert len(set(np.round(ratio, 12))) == 8  # each environment its own draw
+        seen.append(ratio)
+    assert not np.allclose(seen[0], seen[1])
+    damping = np.array([sim.engine_model(i).dof_damping[1] for i in range(8)])
+    assert np.all(damping >= dr.joint_damping_delta.low) and np.all(damping <= dr.joint_damping_delta.high)
+
+
+def test_latency_delays_the_command_by_exactly_k_steps():
+    robot = robots.load("cartpole")
+    task = make_task("cartpole_swingup", robot)
+    for k in (0, 1, 2):
+        dr = dataclasses.replace(PRESETS["none"], action_latency_steps=type(PRESETS["none"].action_latency_steps)(k, k))
+        env = TaskEnv(task, make_simulator("mujoco", robot, 1), dr, seed=0)
+        start = env.state.joint_vel[0, 0]
+        speeds = []
+        for step in range(4):
+            env.step(np.array([[1.0 if step == 0 else 0.0]]))
+            speeds.append(env.state.joint_vel[0, 0] - start)
+        first_push = next(i for i, s in enumerate(speeds) if abs(s) > 0.1)
+        assert first_push == k
+
+
+def test_acrobot_tip_height_matches_forward_kinematics():
+    robot = robots.load("acrobot")
+    task = make_task("acrobot_swingup", robot)
+    q = np.random.default_rng(0).uniform(-np.pi, np.pi, (16, 2))
+    tip = PointKinematics(robot, "forearm", (0.0, 0.0, 1.0))(q)
+    np.testing.assert_allclose(task.tip_height_m(q), tip[:, 2], atol=1e-12)
+
+
+def test_every_task_has_a_config():
+    for name in ("cartpole", "acrobot", "panda"):
+        config = load_config(CONFIGS / f"{name}.toml")
+        assert config.experiment.task in TASKS
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        (
+            "[experiment]\nname='x'\ntask='cartpole_swingup'\nrobot='cartpole'\n[train]\niteratons=3",
+            "train.iteratons: unknown key",
+        ),
+        (
+            "[experiment]\nname='x'\ntask='cartpole_swingup'\nrobot='cartpole'\n[env]\nnum_envs='many'",
+            "env.num_envs: expected an integer",
+        ),
+        (
+            "[experiment]\nname='x'\ntask='cartpole_swingup'\nrobot='cartpole'\n[env]\nnum_envs=0",
+            "env.num_envs: must be positive",
+        ),
+        (
+            "[experiment]\nname='x'\ntask='cartpole_swingup'\nrobot='acrobot'",
+            "experiment.robot: task 'cartpole_swingup' is written for robot 'cartpole'",
+        ),
+        ("[experiment]\nname='x'\ntask='cartpole_swingup'", "experiment.robot: missing"),
+        (
+            "[experiment]\nname='x'\ntask='cartpole_swingup'\nrobot='cartpole'\n[ppo]\ngamma=1.5",
+            "ppo.gamma: must be in",
+        ),
+    ],
+)
+def test_bad_config_values_are_refused_naming_the_key(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        load_config(path)
+
+
+@pytest.mark.parametrize(
+    ("ranges", "message"),
+    [
+        ("link_mass_scale = [1.2, 0.8]", "link_mass_scale: low 1.2 is above high 0.8"),
+        ("joint_friction_delta = [-1.0, 0.1]", "joint_friction_delta"),
+        ("mass_scale = [1, 2]", "mass_scale: unknown key"),
+    ],
+)
+def test_bad_randomization_ranges_are_refused(tmp_path, ranges, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(
+        f"[experiment]\nname='x'\ntask='cartpole_swingup'\nrobot='cartpole'\n[randomization]\npreset='low'\n[randomization.ranges]\n{ranges}\n"
+    )
+    with pytest.raises(ParamError, match=message):
+        load_config(path)
+
+
+def test_bad_config_on_the_command_line_exits_2_without_output(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text("[experiment]\nname='x'\ntask='nope'\nrobot='cartpole'\n")
+    result = subprocess.run(
+        [sys.executable, "-m", "pipeline", "train", "--config", str(path), "--out", str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 2 and "experiment.task: unknown task 'nope'" in result.stderr
+    assert "Traceback" not in result.stderr and not (tmp_path / "out").exists()
