@@ -145,10 +145,9 @@ def from_dict(cls, data: dict, prefix: str = ""):
 
 
 def validate(config: Config) -> Config:
+    import robots
     from pipeline.tasks import TASKS
     from randomization.distributions import resolve
-
-    import robots
 
     e = config.experiment
     if e.task not in TASKS:
