@@ -91,6 +91,32 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from pipeline.stages.evaluate import DEFAULT_TARGETS, evaluate
+
+    summary = evaluate(
+        args.policy,
+        args.out,
+        targets=args.targets or DEFAULT_TARGETS,
+        episodes=args.episodes,
+        seed=args.seed,
+        sweeps=not args.no_sweeps,
+        sweep_episodes=args.sweep_episodes,
+        profiles_file=args.profiles,
+        workers=args.workers,
+    )
+    source = summary["source"]["mean_score"]["value"]
+    print(f"source (mujoco nominal): score {source:.2f}, success {summary['source']['success']['value']:.0%}")
+    for name, t in summary["targets"].items():
+        gap = t["gap"]
+        print(
+            f"{name:<18} score {t['mean_score']['value']:.2f}  gap {gap['value']:+.3f} "
+            f"[{gap['ci_low']:+.3f}, {gap['ci_high']:+.3f}]  success {t['success']['value']:.0%}"
+        )
+    print(f"-> {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m pipeline",
@@ -127,6 +153,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=("cpu", "cuda"), help="override train.device")
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt and replace DIR when done")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser(
+        "evaluate", help="evaluate a policy in MuJoCo, PyBullet and the reality proxy, with paired episodes"
+    )
+    p.add_argument(
+        "--policy", required=True, type=Path, metavar="DIR", help="a train output folder (policy.pt + policy.json)"
+    )
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (must not exist)")
+    p.add_argument("--targets", nargs="+", metavar="T", help="mujoco-dr, pybullet, proxy-<profile> (default: all)")
+    p.add_argument("--episodes", type=int, default=100, help="paired episodes per target (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
+    p.add_argument("--sweep-episodes", type=int, default=20, help="episodes per robustness-sweep point (default 20)")
+    p.add_argument("--no-sweeps", action="store_true", help="skip the per-parameter robustness sweeps")
+    p.add_argument("--profiles", type=Path, metavar="FILE", help="TOML with extra [[profile]] reality profiles")
+    p.add_argument("--workers", type=int, help="worker processes (default: one per core); results do not depend on it")
+    p.set_defaults(func=cmd_evaluate)
     return parser
 
 

@@ -177,16 +177,18 @@ def test_interrupted_training_leaves_nothing(tmp_path, monkeypatch):
 
 
 def test_a_short_cartpole_run_improves_the_return(tmp_path):
+    """The same seed trained for 1 and for 20 iterations, each evaluated deterministically on the
+    same 32 episodes: the longer run earns a clearly higher return."""
     config = load_config(CONFIGS / "cartpole.toml")
     config = dataclasses.replace(
         config,
         env=dataclasses.replace(config.env, num_envs=256),
-        train=dataclasses.replace(config.train, eval_episodes=16, eval_interval=0),
+        train=dataclasses.replace(config.train, eval_episodes=32, eval_interval=0),
     )
-    train(config, tmp_path / "run", iterations=15, progress=False)
-    log = pd.read_parquet(tmp_path / "run" / "train_log.parquet")
-    early, late = log["mean_episode_return"].iloc[1:4].mean(), log["mean_episode_return"].iloc[-3:].mean()
-    assert late > 1.5 * early
+    early = train(config, tmp_path / "early", iterations=1, progress=False)
+    late = train(config, tmp_path / "late", iterations=20, progress=False)
+    assert late["mean_return"] > 2.0 * early["mean_return"], (early["mean_return"], late["mean_return"])
+    assert late["mean_normalised_score"] > early["mean_normalised_score"]
 
 
 def test_dr_resampling_changes_engine_fields_within_range_and_never_compounds():

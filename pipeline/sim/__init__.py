@@ -5,8 +5,8 @@ from pipeline.sim.base import JointState, Simulator, UnsupportedParamError
 BACKENDS = ("mujoco", "pybullet", "pinocchio")
 
 
-def make_simulator(backend: str, robot, num_envs: int) -> Simulator:
-    """Build a backend by name; engines are imported only when asked for."""
+def make_simulator(backend: str, robot, num_envs: int, profile=None) -> Simulator:
+    """Build a backend by name ('proxy' takes a RealityProfile); engines are imported only when asked for."""
     if backend == "mujoco":
         from pipeline.sim.mujoco_backend import MujocoSimulator
 
@@ -19,6 +19,11 @@ def make_simulator(backend: str, robot, num_envs: int) -> Simulator:
         from pipeline.sim.pinocchio_backend import PinocchioSimulator
 
         return PinocchioSimulator(robot, num_envs)
+    if backend == "proxy":
+        from pipeline.sim.proxy_backend import ProxySimulator
+        from randomization.profiles import PROFILES
+
+        return ProxySimulator(robot, num_envs, profile or PROFILES["nominal"])
     raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from pipeline.sim.base import JointState, Simulator, actuator_torque, wrap_to_pi
+from pipeline.sim.base import JointState, Simulator, wrap_to_pi
 from randomization import ParamBatch
 from robots import Robot, RobotError
 
@@ -30,8 +30,13 @@ def build_pinocchio_model(robot: Robot) -> pin.Model:
 class PinocchioSimulator(Simulator):
     name = "pinocchio"
 
+    refine: int = 1
+    """Internal steps per physics step of the command semantics (the proxy integrates finer)."""
+
     def __init__(self, robot: Robot, num_envs: int):
         super().__init__(robot, num_envs)
+        self.dt = robot.timestep_s / self.refine
+        self._pd = robot.actuator_kind == "pd"
         self.model = build_pinocchio_model(robot)
         m = self.model
         ids = [m.getJointId(n) for n in robot.joint_names]
@@ -50,6 +55,15 @@ class PinocchioSimulator(Simulator):
         self._datas = [mdl.createData() for mdl in self._models]
         self._damping = self.params.joint_damping(robot)
         self._friction = self.params.joint_friction(robot)
+        nv = self.model.nv
+        self._lower = np.tril_indices(nv, -1)
+        self._damping_v, self._friction_v = np.zeros((num_envs, nv)), np.zeros((num_envs, nv))
+        # Unactuated dofs: no gains, no torque (limit 0 clamps any command there to 0).
+        self._kp_v, self._kd_v, self._limit_v = (
+            np.zeros((num_envs, nv)),
+            np.zeros((num_envs, nv)),
+            np.zeros((num_envs, nv)),
+        )
         self._angle = np.tile(np.array(robot.default_pose), (num_envs, 1))
         self._q = np.stack([self._to_pin_q(self._angle[i]) for i in range(num_envs)])
         self._v = np.zeros((num_envs, m.nv))
@@ -89,77 +103,82 @@ class PinocchioSimulator(Simulator):
             self._q[i] = self._to_pin_q(state.joint_pos[k])
             self._v[i] = self._to_pin_v(state.joint_vel[k])
 
-    def _explicit_acceleration(self, i: int, q: np.ndarray, v: np.ndarray, tau: np.ndarray, dt: float):
-        """Continuous-time acceleration of env i under joint torque tau (nv), with damping and
-        friction, and the total joint force that produced it."""
-        model, data = self._models[i], self._datas[i]
-        total = tau.copy()
-        total[self._v_idx] -= self._damping[i] * v[self._v_idx]
-        a = pin.aba(model, data, q, v, total).copy()
-        friction = self._friction[i]
-        if np.any(friction > 0):
-            tau_f = self._coulomb_friction(model, data, q, v, a, friction, dt)
-            a += self._minv @ tau_f
-            total += tau_f
-        return a, total
+    # The inner loop works in Pinocchio's velocity order ("v-order", length nv): per-environment
+    # gains, limits, damping and friction are laid out there by _apply_params, so a physics step
+    # is a handful of vector operations and one or two aba calls.
 
-    def _coulomb_friction(self, model, data, q, v, a_free, friction, dt) -> np.ndarray:
-        """Coulomb friction torque (nv), resolved on the next step's velocity (keeps M^-1 in self._minv).
+    def _coulomb_friction(self, i: int, q: np.ndarray, v: np.ndarray, a_free: np.ndarray, dt: float):
+        """Coulomb friction torque (v-order) resolved on the next step's velocity, and M^-1.
 
         The friction torques are those that stop each joint within this step where they can,
         bounded by the friction level: the box-constrained problem that MuJoCo's frictionloss
-        constraint and PyBullet's capped velocity motor solve, here by projected Gauss-Seidel to
-        convergence. While sliding this is exactly -F sign(v + h a); at rest it sticks instead of
-        chattering.
+        constraint and PyBullet's capped velocity motor solve. While every joint slides the answer
+        is -F sign(v + h a) (checked directly); otherwise projected Gauss-Seidel to convergence.
+        At rest a joint sticks instead of chattering.
         """
+        model, data = self._models[i], self._datas[i]
+        bound = self._friction_bound(i, v)
         minv = pin.computeMinverse(model, data, q)
-        minv = np.triu(minv) + np.triu(minv, 1).T  # Pinocchio fills the upper triangle only
-        vi = self._v_idx
-        w = minv[np.ix_(vi, vi)]
-        v_free = v[vi] + dt * a_free[vi]
-        tau = np.zeros(len(vi))
+        minv[self._lower] = minv.T[self._lower]  # Pinocchio fills the upper triangle only
+        v_free = v + dt * a_free
+        tau = -bound * np.sign(v_free)
+        v_next = v_free + dt * (minv @ tau)
+        if np.all((np.sign(v_next) == np.sign(v_free)) | (bound == 0.0)):
+            return tau, minv
         for _ in range(100):
             previous = tau.copy()
-            for j in range(len(vi)):
-                if friction[j] == 0.0:
-                    continue
-                v_next = v_free[j] + dt * (w[j] @ tau)
-                tau[j] = np.clip(tau[j] - v_next / (dt * w[j, j]), -friction[j], friction[j])
-            if np.max(np.abs(tau - previous)) <= 1e-12 * (1.0 + np.max(friction)):
+            for j in np.flatnonzero(bound):
+                v_j = v_free[j] + dt * (minv[j] @ tau)
+                tau[j] = min(max(tau[j] - v_j / (dt * minv[j, j]), -bound[j]), bound[j])
+            if np.max(np.abs(tau - previous)) <= 1e-12 * (1.0 + np.max(bound)):
                 break
-        self._minv = minv
-        out = np.zeros(model.nv)
-        out[vi] = tau
-        return out
+        return tau, minv
+
+    def _friction_bound(self, i: int, v: np.ndarray) -> np.ndarray:
+        """Friction level per dof, v-order (the proxy raises it at rest for stiction)."""
+        return self._friction_v[i]
+
+    def _actuator(self, i: int, command_v: np.ndarray, pos_v: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
+        """Joint torque (v-order) at one physics step: the law of ``base.actuator_torque``, with
+        zero gains and torque on unactuated dofs."""
+        raw = self._kp_v[i] * (command_v - pos_v) - self._kd_v[i] * v if self._pd else command_v
+        return np.minimum(np.maximum(raw, -self._limit_v[i]), self._limit_v[i])
+
+    def _acceleration(self, i: int, q, v, tau: np.ndarray, dt: float, implicit: bool) -> np.ndarray:
+        """Acceleration (v-order) of env i under joint torque tau with damping and friction; with
+        ``implicit``, damping is integrated implicitly as MuJoCo's Euler (eulerdamp) does:
+        (M + h D) a = total force, obtained from aba by adding h D to the armature."""
+        total = tau - self._damping_v[i] * v
+        use_implicit = implicit and self._has_damping[i]
+        if self._has_friction[i]:
+            a_free = pin.aba(self._models[i], self._datas[i], q, v, total).copy()
+            tau_f, minv = self._coulomb_friction(i, q, v, a_free, dt)
+            if not use_implicit:
+                return a_free + minv @ tau_f
+            total = total + tau_f
+        model = self._implicit[i] if use_implicit else self._models[i]
+        return pin.aba(model, self._datas[i], q, v, total).copy()
 
     def step(self, command: np.ndarray, n_substeps: int | None = None) -> None:
         command = self._check_command(command)
-        h = self.robot.timestep_s
-        act_v = self._v_idx[self.robot.actuated_index]
+        h = self.dt
+        steps = (n_substeps or self.robot.decimation) * self.refine
+        vi = self._v_idx
+        act_v = vi[self.robot.actuated_index]
+        command_v = np.zeros(self.model.nv)
+        pos_v = np.zeros(self.model.nv)
         for i in range(self.num_envs):
             q, v = self._q[i], self._v[i]
-            for _ in range(n_substeps or self.robot.decimation):
-                pos = self._from_pin_q(q, self._angle[i])
-                self._angle[i] = pos
-                torque = actuator_torque(
-                    self.robot,
-                    self.params.take([i]),
-                    command[i : i + 1],
-                    pos[None],
-                    v[self._v_idx][None],
-                )[0]
-                tau = np.zeros(self.model.nv)
-                tau[act_v] = torque
-                a, total = self._explicit_acceleration(i, q, v, tau, h)
-                if np.any(self._damping[i] > 0):
-                    # Joint damping implicit, as MuJoCo's Euler integrator (eulerdamp) does it:
-                    # (M + h D) a = total force, where the explicit step solves M a = total force.
-                    # Adding h D to the armature gives exactly that matrix to aba.
-                    a = pin.aba(self._implicit[i], self._datas[i], q, v, total)
+            model = self._models[i]
+            command_v[act_v] = command[i]
+            pos_v[vi] = self._angle[i]
+            for _ in range(steps):
+                a = self._acceleration(i, q, v, self._actuator(i, command_v, pos_v, v, h), h, implicit=True)
                 v = v + h * a
-                q = pin.integrate(self._models[i], q, v * h)
-            self._q[i], self._v[i] = q, v
-            self._angle[i] = self._from_pin_q(q, self._angle[i])
+                q = pin.integrate(model, q, v * h)
+                # The canonical (unwrapped) angle advances exactly as pin.integrate turns (cos, sin).
+                pos_v = pos_v + h * v
+            self._q[i], self._v[i], self._angle[i] = q, v, pos_v[vi]
 
     def state(self) -> JointState:
         return JointState(self._angle.copy(), self._v[:, self._v_idx].copy())
@@ -170,7 +189,7 @@ class PinocchioSimulator(Simulator):
         for i in range(self.num_envs):
             q = self._to_pin_q(state.joint_pos[i])
             v = self._to_pin_v(state.joint_vel[i])
-            a, _ = self._explicit_acceleration(i, q, v, self._to_pin_v(joint_torque[i]), self.robot.timestep_s)
+            a = self._acceleration(i, q, v, self._to_pin_v(joint_torque[i]), self.dt, implicit=False)
             out[i] = a[self._v_idx]
         return out
 
@@ -197,10 +216,18 @@ class PinocchioSimulator(Simulator):
             self._models[i] = model
             self._datas[i] = model.createData()
             implicit = model.copy()
-            implicit.armature[self._v_idx] += self.robot.timestep_s * damping[k]
+            implicit.armature[self._v_idx] += self.dt * damping[k]
             self._implicit[i] = implicit
             self._damping[i] = damping[k]
             self._friction[i] = friction[k]
+        self._has_damping = np.any(self._damping > 0, axis=1)
+        self._has_friction = np.any(self._friction > 0, axis=1)
+        vi, act_v = self._v_idx, self._v_idx[r.actuated_index]
+        self._damping_v[np.ix_(env_ids, vi)] = damping
+        self._friction_v[np.ix_(env_ids, vi)] = friction
+        self._kp_v[np.ix_(env_ids, act_v)] = params.kp(r)
+        self._kd_v[np.ix_(env_ids, act_v)] = params.kd(r)
+        self._limit_v[np.ix_(env_ids, act_v)] = params.torque_limit(r)
 
     def inverse_dynamics(
         self, joint_pos: np.ndarray, joint_vel: np.ndarray, joint_acc: np.ndarray, env: int = 0

@@ -32,7 +32,8 @@ from tqdm import tqdm
 import robots
 from pipeline.artifacts import StageError, atomic_output, write_manifest
 from pipeline.config import Config
-from pipeline.rollout import normalised_score, run_episodes, zero_action_policy
+from pipeline.metrics import normalised_score
+from pipeline.rollout import run_episodes, zero_action_policy
 from pipeline.sim import make_simulator
 from pipeline.tasks import make_task
 from pipeline.train.env import TaskEnv

@@ -72,8 +72,9 @@ class CartpoleSwingup(Task):
 class AcrobotSwingup(Task):
     """Swing the acrobot's tip up from hanging, driving only the elbow.
 
-    Reward: tip height mapped to [0, 1]. Success: the tip reaches 95 % of full height (1.9 m above
-    the shoulder) at some step of the episode (the classic acrobot goal, made stricter).
+    Reward: tip height mapped to [0, 1]. Success: the tip rises one link length above the
+    shoulder at some step of the episode: the classic acrobot goal (Sutton & Barto; Gym's
+    Acrobot-v1), here without ending the episode there.
     """
 
     name = "acrobot_swingup"
@@ -84,7 +85,8 @@ class AcrobotSwingup(Task):
     """Shoulder-to-elbow length (the elbow joint's origin in acrobot.urdf)."""
     forearm_m = 1.0
     """Elbow-to-tip length."""
-    success_height_fraction = 0.95
+    success_height_m = 1.0
+    """One link length above the shoulder."""
 
     def observation_terms(self):
         return (
@@ -118,5 +120,4 @@ class AcrobotSwingup(Task):
         return (self.tip_height_m(ctx.state.joint_pos) + reach) / (2 * reach)
 
     def in_success(self, ctx):
-        reach = self.upper_arm_m + self.forearm_m
-        return self.tip_height_m(ctx.state.joint_pos) >= self.success_height_fraction * reach
+        return self.tip_height_m(ctx.state.joint_pos) >= self.success_height_m

@@ -38,12 +38,29 @@ class StepResult:
 class TaskEnv:
     """N episodes of one task in one simulator, auto-resetting."""
 
-    def __init__(self, task: Task, sim: Simulator, randomization: DomainRandomization, seed: int):
+    def __init__(
+        self,
+        task: Task,
+        sim: Simulator,
+        randomization: DomainRandomization,
+        seed: int,
+        quantization: float = 0.0,
+        jitter_substeps: int = 0,
+    ):
+        """``quantization``: encoder resolution of measured joint positions (0 = exact);
+        ``jitter_substeps``: each control step lasts decimation +- up to this many physics steps."""
         self.task, self.sim, self.dr = task, sim, randomization
         self.robot = task.robot
         self.contract = task.contract()
         self.n = sim.num_envs
-        self.rng = np.random.default_rng(seed)
+        self.quantization, self.jitter = quantization, jitter_substeps
+        # Separate streams, so that episodes pair across domains: the same seed gives the same
+        # starts, goals and noise draws whatever the domain's parameters consume.
+        world, start, noise, push = np.random.SeedSequence(seed).spawn(4)
+        self.rng_world = np.random.default_rng(world)
+        self.rng_start = np.random.default_rng(start)
+        self.rng_noise = np.random.default_rng(noise)
+        self.rng_push = np.random.default_rng(push)
         n, na = self.n, self.contract.num_actions
         self.max_latency = int(randomization.action_latency_steps.high)
         self._actions = np.zeros((n, self.max_latency + 1, na))
@@ -67,9 +84,13 @@ class TaskEnv:
         return StepContext(self.state, self.goal, self.last_action)
 
     def observe(self) -> tuple[np.ndarray, np.ndarray]:
-        terms = self.task.terms(self._ctx())
+        ctx = self._ctx()
+        if self.quantization > 0:
+            measured = np.round(self.state.joint_pos / self.quantization) * self.quantization
+            ctx = StepContext(JointState(measured, self.state.joint_vel), self.goal, self.last_action)
+        terms = self.task.terms(ctx)
         clean = self.contract.assemble(terms)
-        noise = self.rng.standard_normal(clean.shape) * self.contract.noise_std() * self.noise_scale[:, None]
+        noise = self.rng_noise.standard_normal(clean.shape) * self.contract.noise_std() * self.noise_scale[:, None]
         noisy = self.contract.assemble(terms, noise + self.obs_bias)
         p = self.sim.params
         privileged = np.concatenate(
@@ -84,14 +105,14 @@ class TaskEnv:
         if len(ids) == 0:
             return
         k, dr = len(ids), self.dr
-        # Fixed draw order (params, latency, noise level, bias, start): same seed, same episodes.
-        self.sim.set_params(dr.sample_params(self.robot, k, self.rng), ids)
-        self.latency[ids] = dr.sample_latency(k, self.rng)
-        self.noise_scale[ids] = dr.obs_noise_scale.sample(self.rng, k)
-        bias_scale = dr.obs_bias_scale.sample(self.rng, k)
-        signs = self.rng.uniform(-1.0, 1.0, (k, self.contract.obs_dim))
+        # Fixed draw order per stream: same seed, same episodes.
+        self.sim.set_params(dr.sample_params(self.robot, k, self.rng_world), ids)
+        self.latency[ids] = dr.sample_latency(k, self.rng_world)
+        self.noise_scale[ids] = dr.obs_noise_scale.sample(self.rng_world, k)
+        bias_scale = dr.obs_bias_scale.sample(self.rng_world, k)
+        signs = self.rng_noise.uniform(-1.0, 1.0, (k, self.contract.obs_dim))
         self.obs_bias[ids] = signs * bias_scale[:, None] * self.contract.noise_std()
-        start, goal = self.task.sample_start(k, self.rng)
+        start, goal = self.task.sample_start(k, self.rng_start)
         self.sim.reset(start, ids)
         self.goal[ids] = goal
         self._actions[ids] = 0.0
@@ -105,14 +126,24 @@ class TaskEnv:
     def _push(self) -> None:
         dr, n = self.dr, self.n
         forces = np.zeros((n, len(self.robot.link_names), 3))
-        hit = self.rng.uniform(size=n) < dr.push_probability.sample(self.rng, n)
+        rng = self.rng_push
+        hit = rng.uniform(size=n) < dr.push_probability.sample(rng, n)
         if hit.any():
-            link = self.rng.integers(0, len(self.robot.link_names), size=n)
-            direction = self.rng.standard_normal((n, 3))
+            link = rng.integers(0, len(self.robot.link_names), size=n)
+            direction = rng.standard_normal((n, 3))
             direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-            magnitude = dr.push_force_n.sample(self.rng, n)
+            magnitude = dr.push_force_n.sample(rng, n)
             forces[hit, link[hit]] = direction[hit] * magnitude[hit, None]
         self.sim.apply_link_forces(forces)
+
+    def _saturated(self, command: np.ndarray) -> np.ndarray:
+        """(N, A) whether the actuator torque for this command, at the current state, is at its limit."""
+        limit = self.sim.params.torque_limit(self.robot)
+        if self.robot.actuator_kind == "pd":
+            idx = self.robot.actuated_index
+            kp, kd = self.sim.params.kp(self.robot), self.sim.params.kd(self.robot)
+            command = kp * (command - self.state.joint_pos[:, idx]) - kd * self.state.joint_vel[:, idx]
+        return np.abs(command) >= limit
 
     def step(self, action: np.ndarray) -> StepResult:
         action = np.clip(np.asarray(action, dtype=np.float64), -self.contract.action_clip, self.contract.action_clip)
@@ -122,7 +153,13 @@ class TaskEnv:
         delayed = self._actions[np.arange(self.n), self.latency]
         if self._pushes:
             self._push()
-        self.sim.step(self.contract.command(delayed))
+        command = self.contract.command(delayed)
+        self.saturated = self._saturated(command)
+        substeps = self.robot.decimation
+        if self.jitter:
+            # One draw per control step for all environments: the batch steps them together.
+            substeps = max(1, substeps + int(self.rng_push.integers(-self.jitter, self.jitter + 1)))
+        self.sim.step(command, substeps)
         self.state = self.sim.state()
         diverged = ~np.all(np.isfinite(self.state.joint_pos), axis=1) | ~np.all(
             np.abs(self.state.joint_vel) < MAX_JOINT_SPEED, axis=1

@@ -1,0 +1,85 @@
+"""The reality proxy: Pinocchio rigid-body dynamics driven through a reality profile.
+
+On top of the Pinocchio backend (whose physical parameters the profile sets through the same
+ParamBatch as everywhere), the proxy adds what no training simulator here models:
+- an unmodelled payload: a point mass composed into the payload link's inertia;
+- stiction: a joint at rest holds up to stiction_ratio x its Coulomb friction (sliding friction
+  stays the plain level), resolved by the same stop-within-a-step rule, so it never chatters;
+- a torque-speed limit: available torque falls linearly to 0 at torque_speed_limit x the URDF
+  velocity limit;
+- first-order motor lag between the commanded and the applied torque;
+- its own integration timestep (robot timestep / timestep_divisor), PD computed at that rate.
+Latency, control-period jitter and sensor noise, bias and quantisation act on the command and
+observation streams, in the task environment (they are properties of the loop, not of physics).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from pipeline.sim.pinocchio_backend import PinocchioSimulator
+from randomization import ParamBatch
+from randomization.profiles import RealityProfile
+from robots import Robot, RobotError
+
+REST_SPEED = 1e-3
+"""rad/s or m/s below which a joint counts as at rest (stiction applies)."""
+
+
+class ProxySimulator(PinocchioSimulator):
+    name = "proxy"
+
+    def __init__(self, robot: Robot, num_envs: int, profile: RealityProfile):
+        self.profile = profile.validate()
+        self.refine = profile.timestep_divisor
+        link = profile.payload_link or robot.link_names[-1]
+        if link not in robot.link_names:
+            raise RobotError(f"profile {profile.name}: payload_link '{link}' is not a massive link of '{robot.name}'")
+        self._payload_link = robot.link_names.index(link)
+        velocity = np.array([j.velocity_limit for j in robot.joints])[robot.actuated_index]
+        # A URDF without velocity limits (0) gets no torque-speed limit.
+        self._knee_speed = np.where(velocity > 0, profile.torque_speed_limit * velocity, np.inf)
+        if profile.torque_speed_limit == 0:
+            self._knee_speed[:] = np.inf
+        super().__init__(robot, num_envs)
+        self._speed_limited = bool(np.isfinite(self._knee_speed).any())
+        self._knee_speed_v = np.full(self.model.nv, np.inf)
+        self._knee_speed_v[self._v_idx[robot.actuated_index]] = self._knee_speed
+        self._motor = np.zeros((num_envs, self.model.nv))
+        """Applied torque per dof (v-order), lagging the commanded one."""
+
+    def reset(self, state, env_ids=None) -> None:
+        super().reset(state, env_ids)
+        self._motor[self._ids(env_ids)] = 0.0
+
+    def _apply_params(self, params: ParamBatch, env_ids: np.ndarray) -> None:
+        super()._apply_params(params, env_ids)
+        fraction = self.profile.payload_mass_fraction
+        if fraction == 0:
+            return
+        mass = params.link_mass_kg(self.robot)[:, self._payload_link]
+        com = params.link_com_m(self.robot)[:, self._payload_link]
+        jid, placement = self._link_frames[self._payload_link]
+        for k, i in enumerate(env_ids):
+            point = pin.Inertia(
+                fraction * mass[k], com[k] + np.asarray(self.profile.payload_offset_m), np.zeros((3, 3))
+            )
+            for model in (self._models[i], self._implicit[i]):
+                model.inertias[jid] = model.inertias[jid] + placement.act(point)
+            self._datas[i] = self._models[i].createData()
+
+    def _friction_bound(self, i: int, v: np.ndarray) -> np.ndarray:
+        at_rest = np.abs(v) < REST_SPEED
+        return np.where(at_rest, self.profile.stiction_ratio, 1.0) * self._friction_v[i]
+
+    def _actuator(self, i, command_v, pos_v, v, dt):
+        torque = super()._actuator(i, command_v, pos_v, v, dt)
+        if self._speed_limited:
+            available = self._limit_v[i] * np.clip(1.0 - np.abs(v) / self._knee_speed_v, 0.0, 1.0)
+            torque = np.minimum(np.maximum(torque, -available), available)
+        tc = self.profile.motor_time_constant_s
+        if tc > 0:
+            self._motor[i] += dt / (tc + dt) * (torque - self._motor[i])
+            return self._motor[i].copy()
+        return torque

@@ -1,0 +1,169 @@
+"""Evaluate stage: paired episodes across domains, the summary's gaps and CIs, and bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+
+from pipeline.policy_io import ContractError
+from pipeline.stages import evaluate as evaluate_stage
+from pipeline.stages.evaluate import DEFAULT_TARGETS, evaluate
+from pipeline.stages.train import train
+from randomization.profiles import PROFILES, ROBUSTNESS_GRID
+from tests.test_train import tiny
+
+
+@pytest.fixture(scope="module")
+def policy_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("policy") / "cartpole"
+    train(tiny(iterations=2), out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def evaluated(policy_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval") / "run"
+    summary = evaluate(policy_dir, out, episodes=6, seed=0, sweep_episodes=2, progress=False, workers=2)
+    return out, summary
+
+
+def test_outputs_cover_every_target_with_gaps_and_cis(evaluated):
+    out, summary = evaluated
+    table = pd.read_parquet(out / "episodes.parquet")
+    expected = {
+        "domain",
+        "profile",
+        "parameters",
+        "seed",
+        "return",
+        "normalised_score",
+        "success",
+        "length",
+        "termination",
+        "torque_saturation",
+        "action_smoothness",
+    }
+    assert expected <= set(table.columns)
+    assert set(summary["targets"]) == set(DEFAULT_TARGETS)
+    for name in ("pybullet", *(f"proxy-{p}" for p in PROFILES)):
+        target = summary["targets"][name]
+        assert target["episodes"] == 6
+        for key in ("gap", "ratio", "mean_score"):
+            assert target[key]["ci_low"] <= target[key]["value"] <= target[key]["ci_high"]
+        assert set(target["success_drop"]) == {"source", "target", "drop"}
+    assert (table.groupby("domain").size()[list(summary["targets"])] == 6).all()
+    assert set(table["termination"]) <= {"success", "failure", "time_out", "diverged"}
+    assert set(summary["robustness"]) == set(ROBUSTNESS_GRID)
+    for parameter, curve in summary["robustness"].items():
+        assert (
+            len(curve["mean_scores"]) == len(ROBUSTNESS_GRID[parameter])
+            and "auc" in curve
+            and "breaking_point" in curve
+        )
+    assert summary["replay_rms"]["proxy"] < 1e-6  # one action sequence, MuJoCo vs the nominal proxy
+    assert json.loads((out / "summary.json").read_text()) == summary
+    assert (out / "manifest.json").is_file()
+
+
+def test_episodes_are_paired_and_the_nominal_proxy_matches_the_source(evaluated):
+    out, summary = evaluated
+    table = pd.read_parquet(out / "episodes.parquet")
+    source = table[table["domain"] == "mujoco"].sort_values("episode")
+    proxy = table[table["domain"] == "proxy-nominal"].sort_values("episode")
+    pd.testing.assert_series_equal(
+        source["normalised_score"].reset_index(drop=True), proxy["normalised_score"].reset_index(drop=True), atol=1e-6
+    )
+    assert abs(summary["targets"]["proxy-nominal"]["gap"]["value"]) < 1e-6
+
+
+def test_evaluation_is_deterministic_for_a_seed_and_worker_count_free(policy_dir, tmp_path):
+    a = evaluate(
+        policy_dir,
+        tmp_path / "a",
+        targets=["pybullet", "proxy-severe"],
+        episodes=4,
+        sweeps=False,
+        progress=False,
+        workers=1,
+    )
+    b = evaluate(
+        policy_dir,
+        tmp_path / "b",
+        targets=["pybullet", "proxy-severe"],
+        episodes=4,
+        sweeps=False,
+        progress=False,
+        workers=2,
+    )
+    assert a["targets"] == b["targets"]
+    pd.testing.assert_frame_equal(
+        pd.read_parquet(tmp_path / "a" / "episodes.parquet"), pd.read_parquet(tmp_path / "b" / "episodes.parquet")
+    )
+
+
+def _cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "pipeline", "evaluate", *map(str, args)], capture_output=True, text=True
+    )
+
+
+def test_truncated_policy_is_exit_2_with_nothing_written(policy_dir, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(policy_dir, broken)
+    data = (broken / "policy.pt").read_bytes()
+    (broken / "policy.pt").write_bytes(data[: len(data) // 2])
+    result = _cli("--policy", broken, "--out", tmp_path / "out", "--episodes", 2, "--no-sweeps")
+    assert result.returncode == 2 and "policy.pt" in result.stderr and "Traceback" not in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+    (broken / "policy.json").unlink()
+    result = _cli("--policy", broken, "--out", tmp_path / "out", "--episodes", 2)
+    assert result.returncode == 2 and "no such policy contract" in result.stderr
+
+
+def test_contract_mismatch_is_refused_naming_it(policy_dir, tmp_path):
+    broken = tmp_path / "mismatch"
+    shutil.copytree(policy_dir, broken)
+    contract = json.loads((broken / "policy.json").read_text())
+    contract["joint_names"] = ["hinge", "slider"]
+    (broken / "policy.json").write_text(json.dumps(contract))
+    with pytest.raises(ContractError, match="policy joints \\['hinge', 'slider'\\] do not match"):
+        evaluate(broken, tmp_path / "out", episodes=2, sweeps=False, progress=False)
+    contract["joint_names"] = ["slider", "hinge"]
+    contract["observation"][0]["size"] = 3
+    contract["obs_dim"] = sum(t["size"] for t in contract["observation"])
+    (broken / "policy.json").write_text(json.dumps(contract))
+    with pytest.raises(ContractError, match="observation"):
+        evaluate(broken, tmp_path / "out", episodes=2, sweeps=False, progress=False)
+
+
+def test_interrupted_evaluation_leaves_nothing(policy_dir, tmp_path, monkeypatch):
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluate_stage, "_episode_rows", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(
+            policy_dir, tmp_path / "out", targets=["pybullet"], episodes=2, sweeps=False, progress=False, workers=1
+        )
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_evaluation_needs_no_rsl_rl(policy_dir, tmp_path):
+    code = (
+        "import sys; from pipeline.stages.evaluate import evaluate; "
+        f"evaluate({str(policy_dir)!r}, {str(tmp_path / 'out')!r}, targets=['proxy-mild'], episodes=2, sweeps=False, progress=False, workers=1); "
+        "assert 'rsl_rl' not in sys.modules, 'rsl_rl was imported'"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+
+
+def test_unknown_target_is_a_clear_error(policy_dir, tmp_path):
+    result = _cli("--policy", policy_dir, "--out", tmp_path / "out", "--targets", "gazebo")
+    assert result.returncode == 2 and "unknown target 'gazebo'" in result.stderr
