@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import robots
-from pipeline.rollout import run_episodes, zero_action_policy
+from pipeline.rollout import run_episodes
 from pipeline.sim import JointState, make_simulator
 from pipeline.tasks import make_task
 from randomization import ParamError
@@ -72,9 +72,11 @@ def test_latency_delays_the_response_by_exactly_k_control_steps(k):
     profile = dataclasses.replace(NOMINAL, name="lat", latency_steps=k)
     kicks = []
 
-    def policy(obs, state={"t": 0}):
-        action = np.full((obs.shape[0], 1), 1.0 if state["t"] == 0 else 0.0)
-        state["t"] += 1
+    calls = {"t": 0}
+
+    def policy(obs):
+        action = np.full((obs.shape[0], 1), 1.0 if calls["t"] == 0 else 0.0)
+        calls["t"] += 1
         return action
 
     from pipeline.train.env import TaskEnv
