@@ -12,10 +12,10 @@ STAMP := $(VENV)/.installed
 ROBOTS := cartpole acrobot panda
 RUNS := runs
 
-.PHONY: help venv test lint format parity pipeline clean bench-train
+.PHONY: help venv test lint format parity train evaluate pipeline clean bench-train bench-eval
 
 help: ## list the targets
-	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
+	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -45,9 +45,28 @@ $(RUNS)/parity/%.json: $(STAMP) robots/%/robot.toml robots/%/%.urdf
 
 parity: $(foreach r,$(ROBOTS),$(RUNS)/parity/$(r).json) ## backend parity for every shipped robot (runs/parity/*.json)
 
-# The pipeline grows with its stages; today it is the parity stage (see README).
-pipeline: parity ## run the default experiment end to end (today: parity)
-	@echo "pipeline done: parity tables in $(RUNS)/parity/"
+# Stages over files, for EXP=<experiment> (pipeline/configs/$(EXP).toml). Each stage writes its
+# folder atomically; the summary.json inside is the make target.
+EXP ?= cartpole
+RUN := $(RUNS)/$(EXP)
+
+$(RUN)/policy/summary.json: $(STAMP) pipeline/configs/$(EXP).toml
+	rm -rf $(RUN)/policy
+	$(PY) -m pipeline train --config pipeline/configs/$(EXP).toml --out $(RUN)/policy
+
+$(RUN)/eval/summary.json: $(RUN)/policy/summary.json
+	rm -rf $(RUN)/eval
+	$(PY) -m pipeline evaluate --policy $(RUN)/policy --out $(RUN)/eval
+
+train: $(RUN)/policy/summary.json ## train EXP (default cartpole) into runs/EXP/policy
+evaluate: $(RUN)/eval/summary.json ## evaluate EXP's policy in every target into runs/EXP/eval
+
+# The pipeline grows with its stages: parity, train, evaluate today (sweep and report to come).
+pipeline: parity evaluate ## run the default experiment end to end
+	@echo "pipeline done: parity in $(RUNS)/parity/, policy in $(RUN)/policy/, evaluation in $(RUN)/eval/summary.json"
+
+bench-eval: $(RUNS)/cartpole/policy/summary.json ## benchmark: 100 paired cartpole episodes, proxy vs bare Pinocchio
+	$(PY) -m pipeline.bench eval --policy $(RUNS)/cartpole/policy
 
 clean: ## remove run artifacts (keeps .venv)
 	rm -rf $(RUNS)

@@ -111,13 +111,74 @@ def bench_train(names: list[str], out: Path | None) -> int:
     return 0
 
 
+def bare_pinocchio_rate(robot, seconds: float = 2.0) -> float:
+    """Steps per second of a bare Python loop of pin.aba + pin.integrate on the robot."""
+    import pinocchio as pin
+
+    model = pin.buildModelFromXML(robot.urdf.physics_urdf)
+    data = model.createData()
+    q, v, tau, h = pin.neutral(model), np.zeros(model.nv), np.zeros(model.nv), robot.timestep_s
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        for _ in range(1000):
+            a = pin.aba(model, data, q, v, tau)
+            v = v + h * a
+            q = pin.integrate(model, q, v * h)
+        steps += 1000
+    return steps / (time.perf_counter() - start)
+
+
+def proxy_rate(robot, profile, num_envs: int = 20, control_steps: int = 20) -> float:
+    """Internal physics steps per second of the proxy at a profile (one environment's worth)."""
+    from pipeline.sim import JointState
+
+    sim = make_simulator("proxy", robot, num_envs, profile)
+    sim.set_params(profile.randomization().sample_params(robot, num_envs, np.random.default_rng(0)))
+    sim.reset(JointState(np.tile(robot.default_pose, (num_envs, 1)), np.zeros((num_envs, robot.n_joints))))
+    idx = robot.actuated_index
+    command = np.tile(np.array(robot.default_pose)[idx], (num_envs, 1)) if robot.actuator_kind == "pd" else np.zeros((num_envs, len(idx)))
+    rng = np.random.default_rng(0)
+    start = time.perf_counter()
+    for _ in range(control_steps):
+        sim.step(command + rng.uniform(-0.1, 0.1, command.shape))
+    elapsed = time.perf_counter() - start
+    return num_envs * control_steps * robot.decimation * sim.refine / elapsed
+
+
+def bench_eval(policy: Path, episodes: int) -> int:
+    from pipeline.stages.evaluate import evaluate
+    from randomization.profiles import PROFILES
+
+    tmp = Path(tempfile.mkdtemp()) / "eval"
+    start = time.perf_counter()
+    try:
+        evaluate(policy, tmp, episodes=episodes, sweeps=False, progress=True)
+    finally:
+        shutil.rmtree(tmp.parent, ignore_errors=True)
+    wall = time.perf_counter() - start
+    print(f"{episodes} paired episodes x 7 domains ({policy}): {wall:.1f} s wall (target <= 60 s)")
+    print(f"{'robot':<10} {'bare aba+integrate':>20} {'proxy nominal':>15} {'ratio':>6} {'proxy severe':>14} {'ratio':>6}")
+    for name in robots.available():
+        robot = robots.load(name)
+        bare = bare_pinocchio_rate(robot)
+        nominal, severe = proxy_rate(robot, PROFILES["nominal"]), proxy_rate(robot, PROFILES["severe"])
+        print(f"{name:<10} {bare:>18.0f}/s {nominal:>13.0f}/s {nominal / bare:>6.0%} {severe:>12.0f}/s {severe / bare:>6.0%}")
+    print("(target: proxy >= 30 % of the bare loop; steps are internal physics steps)")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pipeline.bench", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="bench", required=True)
     p = sub.add_parser("train", help="training and stepping speed per task")
     p.add_argument("--experiments", nargs="+", default=list(TARGETS), help="experiments (pipeline/configs/NAME.toml)")
     p.add_argument("--json", type=Path, help="also write the rows as JSON")
+    p = sub.add_parser("eval", help="paired-evaluation wall time and proxy step rate")
+    p.add_argument("--policy", type=Path, required=True, help="a cartpole policy folder (make train)")
+    p.add_argument("--episodes", type=int, default=100)
     args = parser.parse_args(argv)
+    if args.bench == "eval":
+        return bench_eval(args.policy, args.episodes)
     return bench_train(args.experiments, args.json)
 
 
