@@ -39,7 +39,7 @@ format: $(STAMP) ## ruff format and autofix
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
 
-$(RUNS)/parity/%.json: $(STAMP) robots/%/robot.toml robots/%/%.urdf
+$(RUNS)/parity/%.json: $(STAMP) robots/%/robot.toml $(wildcard robots/*/*.urdf)
 	@mkdir -p $(dir $@)
 	$(PY) -m pipeline parity --robot $* --json $@
 

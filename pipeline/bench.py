@@ -136,7 +136,11 @@ def proxy_rate(robot, profile, num_envs: int = 20, control_steps: int = 20) -> f
     sim.set_params(profile.randomization().sample_params(robot, num_envs, np.random.default_rng(0)))
     sim.reset(JointState(np.tile(robot.default_pose, (num_envs, 1)), np.zeros((num_envs, robot.n_joints))))
     idx = robot.actuated_index
-    command = np.tile(np.array(robot.default_pose)[idx], (num_envs, 1)) if robot.actuator_kind == "pd" else np.zeros((num_envs, len(idx)))
+    command = (
+        np.tile(np.array(robot.default_pose)[idx], (num_envs, 1))
+        if robot.actuator_kind == "pd"
+        else np.zeros((num_envs, len(idx)))
+    )
     rng = np.random.default_rng(0)
     start = time.perf_counter()
     for _ in range(control_steps):
@@ -157,12 +161,16 @@ def bench_eval(policy: Path, episodes: int) -> int:
         shutil.rmtree(tmp.parent, ignore_errors=True)
     wall = time.perf_counter() - start
     print(f"{episodes} paired episodes x 7 domains ({policy}): {wall:.1f} s wall (target <= 60 s)")
-    print(f"{'robot':<10} {'bare aba+integrate':>20} {'proxy nominal':>15} {'ratio':>6} {'proxy severe':>14} {'ratio':>6}")
+    print(
+        f"{'robot':<10} {'bare aba+integrate':>20} {'proxy nominal':>15} {'ratio':>6} {'proxy severe':>14} {'ratio':>6}"
+    )
     for name in robots.available():
         robot = robots.load(name)
         bare = bare_pinocchio_rate(robot)
         nominal, severe = proxy_rate(robot, PROFILES["nominal"]), proxy_rate(robot, PROFILES["severe"])
-        print(f"{name:<10} {bare:>18.0f}/s {nominal:>13.0f}/s {nominal / bare:>6.0%} {severe:>12.0f}/s {severe / bare:>6.0%}")
+        print(
+            f"{name:<10} {bare:>18.0f}/s {nominal:>13.0f}/s {nominal / bare:>6.0%} {severe:>12.0f}/s {severe / bare:>6.0%}"
+        )
     print("(target: proxy >= 30 % of the bare loop; steps are internal physics steps)")
     return 0
 

@@ -25,9 +25,20 @@ class PointKinematics:
         ids = [self.model.getJointId(n) for n in robot.joint_names]
         self._q_idx = np.array([self.model.idx_qs[i] for i in ids])
         self._continuous = np.array([self.model.nqs[i] == 2 for i in ids])
+        self._last_key: bytes | None = None
+        self._last = np.empty((0, 3))
 
     def __call__(self, joint_pos: np.ndarray) -> np.ndarray:
-        """(N, J) canonical positions -> (N, 3) world positions."""
+        """(N, J) canonical positions -> (N, 3) world positions (the last answer is reused for the
+        same positions: a task asks for them for its reward, observation and success alike)."""
+        key = joint_pos.tobytes()
+        if key == self._last_key:
+            return self._last.copy()
+        out = self._compute(joint_pos)
+        self._last_key, self._last = key, out
+        return out.copy()
+
+    def _compute(self, joint_pos: np.ndarray) -> np.ndarray:
         out = np.empty((joint_pos.shape[0], 3))
         q = pin.neutral(self.model)
         for i, pos in enumerate(joint_pos):

@@ -22,6 +22,7 @@ import io
 import json
 import logging
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -57,7 +58,9 @@ def _quiet_onnx_exporter():
     level = log.level
     log.setLevel(logging.ERROR)
     try:
-        yield
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)  # torch's own pytree deprecation, inside export
+            yield
     finally:
         log.setLevel(level)
 
