@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 
 MOVABLE_JOINT_TYPES = ("revolute", "continuous", "prismatic")
+MASSLESS_KG = 1e-6
+"""Below this, a link with zero inertia is a massless frame (exporters write 0 or 1e-9)."""
 
 
 class RobotError(ValueError):
@@ -128,9 +130,9 @@ def _parse_inertial(link: ET.Element, where: str) -> LinkInertial | None:
         raise RobotError(f"{where}: link '{name}' has <inertial> without <inertia>")
     keys = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
     comp = {k: _attr_float(ie, k, 0.0, f"{where}: link '{name}' inertia") for k in keys}
-    if mass == 0.0 and not any(comp.values()):
-        # Mass 0 with zero inertia is how many real URDFs write a massless frame (a flange, a
-        # tool tip): the same as no <inertial> at all.
+    if 0.0 <= mass < MASSLESS_KG and not any(comp.values()):
+        # Mass 0 (or a token 1e-9) with zero inertia is how many real URDFs write a massless
+        # frame (a flange, a tool tip): the same as no <inertial> at all.
         return None
     if mass <= 0.0:
         raise RobotError(f"{where}: link '{name}' has non-positive mass {mass:g} kg")
@@ -233,6 +235,11 @@ def parse_urdf(text: str, path: Path | None = None) -> UrdfModel:
         inertial = _parse_inertial(link, where)
         if inertial is not None:
             inertials.append(inertial)
+        elif link.find("inertial") is not None:
+            # A massless frame written as a (token) inertial: drop it, so that every engine sees
+            # exactly the same massless link (Pinocchio's recomposed inertias skip it).
+            link.remove(link.find("inertial"))
+            notes.append(f"link '{name}': zero-inertia, near-zero mass inertial treated as a massless frame")
         dropped = 0
         for kind in ("visual", "collision"):
             for index, shape in enumerate(link.findall(kind)):

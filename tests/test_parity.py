@@ -45,11 +45,16 @@ def _example_robot_data(suffix: str):
 
 @pytest.mark.parametrize(
     "urdf",
-    ["ur_description/urdf/ur5_robot.urdf", "double_pendulum_description/urdf/double_pendulum.urdf"],
+    [
+        "ur_description/urdf/ur5_robot.urdf",
+        "double_pendulum_description/urdf/double_pendulum.urdf",
+        "so_arm_description/urdf/so101.urdf",
+    ],
 )
 def test_parity_passes_for_third_party_urdfs_with_package_meshes(urdf):
     """Real URDFs this project did not write: package:// meshes, off-diagonal inertias, limits
-    written as lower = upper = 0, joint damping on 0.3 kg links."""
+    written as lower = upper = 0, joint damping on 0.3 kg links, joints listed tip-first, and a
+    massless frame written with a token 1e-9 kg."""
     path = _example_robot_data(urdf)
     assert "package://" in path.read_text()
     robot = robots.robot_from_urdf(path)

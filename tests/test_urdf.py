@@ -62,14 +62,21 @@ def test_missing_urdf_file_exits_2(tmp_path):
     assert result.returncode == 2 and "no such URDF file" in result.stderr and "Traceback" not in result.stderr
 
 
-def test_massless_frame_links_are_accepted(write_urdf):
+@pytest.mark.parametrize("mass", ["0", "1e-9"])
+def test_massless_frame_links_are_accepted(write_urdf, mass):
     text = one_link(rod()).replace(
         "</robot>",
-        '<link name="tip"><inertial><mass value="0"/><inertia ixx="0" iyy="0" izz="0" ixy="0" ixz="0" iyz="0"/></inertial></link>'
+        f'<link name="tip"><inertial><mass value="{mass}"/><inertia ixx="0" iyy="0" izz="0" ixy="0" ixz="0" iyz="0"/></inertial></link>'
         '<joint name="tip_fixed" type="fixed"><parent link="l"/><child link="tip"/></joint></robot>',
     )
     robot = robots.robot_from_urdf(write_urdf(text))
     assert robot.link_names == ("l",)
+
+
+def test_a_point_mass_is_not_positive_definite(write_urdf):
+    inertial = '<inertial><mass value="0.5"/><inertia ixx="0" iyy="0" izz="0" ixy="0" ixz="0" iyz="0"/></inertial>'
+    with pytest.raises(RobotError, match="not positive definite"):
+        robots.robot_from_urdf(write_urdf(one_link(inertial)))
 
 
 def test_equal_limits_are_treated_as_unlimited(write_urdf):
