@@ -136,6 +136,21 @@ class Simulator(ABC):
             raise ValueError(f"state has shapes {state.joint_pos.shape}/{state.joint_vel.shape}, expected {expected}")
 
 
+def actuator_demand(
+    robot: Robot,
+    params: ParamBatch,
+    command: np.ndarray,
+    joint_pos: np.ndarray,
+    joint_vel: np.ndarray,
+) -> np.ndarray:
+    """Actuated-joint torque (N, A) a command asks for before the limit: the command itself, or
+    kp (target - q) - kd qd for PD robots."""
+    if robot.actuator_kind != "pd":
+        return command
+    idx = robot.actuated_index
+    return params.kp(robot) * (command - joint_pos[:, idx]) - params.kd(robot) * joint_vel[:, idx]
+
+
 def actuator_torque(
     robot: Robot,
     params: ParamBatch,
@@ -145,13 +160,8 @@ def actuator_torque(
 ) -> np.ndarray:
     """Actuated-joint torque (N, A) for a command, at one physics step; the one definition that the
     backends without native actuators use (MuJoCo's actuators are configured to the same law)."""
-    idx = robot.actuated_index
-    if robot.actuator_kind == "pd":
-        raw = params.kp(robot) * (command - joint_pos[:, idx]) - params.kd(robot) * joint_vel[:, idx]
-    else:
-        raw = command
     limit = params.torque_limit(robot)
-    return np.clip(raw, -limit, limit)
+    return np.clip(actuator_demand(robot, params, command, joint_pos, joint_vel), -limit, limit)
 
 
 def wrap_to_pi(angle: np.ndarray) -> np.ndarray:

@@ -53,8 +53,6 @@ class PinocchioSimulator(Simulator):
         self._implicit = [m.copy() for _ in range(num_envs)]
         """Per env: the model with armature + h * damping, for the implicit-damping solve."""
         self._datas = [mdl.createData() for mdl in self._models]
-        self._damping = self.params.joint_damping(robot)
-        self._friction = self.params.joint_friction(robot)
         nv = self.model.nv
         self._lower = np.tril_indices(nv, -1)
         self._damping_v, self._friction_v = np.zeros((num_envs, nv)), np.zeros((num_envs, nv))
@@ -218,13 +216,11 @@ class PinocchioSimulator(Simulator):
             implicit = model.copy()
             implicit.armature[self._v_idx] += self.dt * damping[k]
             self._implicit[i] = implicit
-            self._damping[i] = damping[k]
-            self._friction[i] = friction[k]
-        self._has_damping = np.any(self._damping > 0, axis=1)
-        self._has_friction = np.any(self._friction > 0, axis=1)
         vi, act_v = self._v_idx, self._v_idx[r.actuated_index]
         self._damping_v[np.ix_(env_ids, vi)] = damping
         self._friction_v[np.ix_(env_ids, vi)] = friction
+        self._has_damping = np.any(self._damping_v > 0, axis=1)
+        self._has_friction = np.any(self._friction_v > 0, axis=1)
         self._kp_v[np.ix_(env_ids, act_v)] = params.kp(r)
         self._kd_v[np.ix_(env_ids, act_v)] = params.kd(r)
         self._limit_v[np.ix_(env_ids, act_v)] = params.torque_limit(r)
@@ -237,7 +233,8 @@ class PinocchioSimulator(Simulator):
         model, data = self._models[env], self._datas[env]
         q, v, a = self._to_pin_q(joint_pos), self._to_pin_v(joint_vel), self._to_pin_v(joint_acc)
         tau = pin.rnea(model, data, q, v, a)[self._v_idx]
-        return tau + self._damping[env] * joint_vel + self._friction[env] * np.sign(joint_vel)
+        vi = self._v_idx
+        return tau + self._damping_v[env, vi] * joint_vel + self._friction_v[env, vi] * np.sign(joint_vel)
 
     def joint_inertia(self, joint_pos: np.ndarray, env: int = 0) -> np.ndarray:
         """Joint-space inertia matrix (J, J) at a canonical position (armature included)."""

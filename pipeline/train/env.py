@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.sim import JointState, Simulator
+from pipeline.sim.base import actuator_demand
 from pipeline.tasks import StepContext, Task
 from randomization import PARAM_FIELDS, DomainRandomization
 
@@ -138,12 +139,9 @@ class TaskEnv:
 
     def _saturated(self, command: np.ndarray) -> np.ndarray:
         """(N, A) whether the actuator torque for this command, at the current state, is at its limit."""
-        limit = self.sim.params.torque_limit(self.robot)
-        if self.robot.actuator_kind == "pd":
-            idx = self.robot.actuated_index
-            kp, kd = self.sim.params.kp(self.robot), self.sim.params.kd(self.robot)
-            command = kp * (command - self.state.joint_pos[:, idx]) - kd * self.state.joint_vel[:, idx]
-        return np.abs(command) >= limit
+        p = self.sim.params
+        demand = actuator_demand(self.robot, p, command, self.state.joint_pos, self.state.joint_vel)
+        return np.abs(demand) >= p.torque_limit(self.robot)
 
     def step(self, action: np.ndarray) -> StepResult:
         action = np.clip(np.asarray(action, dtype=np.float64), -self.contract.action_clip, self.contract.action_clip)
