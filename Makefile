@@ -12,7 +12,7 @@ STAMP := $(VENV)/.installed
 ROBOTS := cartpole acrobot panda
 RUNS := runs
 
-.PHONY: help venv test lint format parity train evaluate pipeline clean bench-train bench-eval
+.PHONY: help venv test lint format parity train sweep evaluate pipeline clean bench-train bench-eval
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -48,6 +48,7 @@ parity: $(foreach r,$(ROBOTS),$(RUNS)/parity/$(r).json) ## backend parity for ev
 # Stages over files, for EXP=<experiment> (pipeline/configs/$(EXP).toml). Each stage writes its
 # folder atomically; the summary.json inside is the make target.
 EXP ?= cartpole
+EXECUTOR ?= process
 RUN := $(RUNS)/$(EXP)
 
 $(RUN)/policy/summary.json: $(STAMP) pipeline/configs/$(EXP).toml
@@ -58,7 +59,11 @@ $(RUN)/eval/summary.json: $(RUN)/policy/summary.json
 	rm -rf $(RUN)/eval
 	$(PY) -m pipeline evaluate --policy $(RUN)/policy --out $(RUN)/eval
 
+$(RUN)/sweep/summary.json: $(STAMP) pipeline/configs/$(EXP).toml
+	$(PY) -m pipeline sweep --config pipeline/configs/$(EXP).toml --out $(RUN)/sweep --executor $(EXECUTOR)
+
 train: $(RUN)/policy/summary.json ## train EXP (default cartpole) into runs/EXP/policy
+sweep: $(RUN)/sweep/summary.json ## DR levels x seeds for EXP into runs/EXP/sweep (resumable; EXECUTOR=ray for Ray)
 evaluate: $(RUN)/eval/summary.json ## evaluate EXP's policy in every target into runs/EXP/eval
 
 # The pipeline grows with its stages: parity, train, evaluate today (sweep and report to come).

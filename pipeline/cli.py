@@ -117,6 +117,30 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from pipeline.config import load_config
+    from pipeline.stages.sweep import sweep
+
+    summary = sweep(
+        load_config(args.config), args.out, executor=args.executor, address=args.address, workers=args.workers
+    )
+    failed = [c["cell"] for c in summary["cells"] if c.get("status") != "ok"]
+    for level, targets in summary["levels"].items():
+        gaps = ", ".join(
+            f"{t} {v['gap']['value']:+.3f} [{v['gap']['ci_low']:+.3f}, {v['gap']['ci_high']:+.3f}]"
+            for t, v in targets.items()
+        )
+        print(f"level {level}: {gaps}")
+    for target, c in summary["correlation"].items():
+        print(
+            f"{target:<18} SRCC {c['spearman']:+.2f}  Pearson {c['pearson']:+.2f}  MMRV {c['mmrv']:.3f}  ({c['policies']} policies)"
+        )
+    if failed:
+        print(f"{len(failed)} cell(s) failed: {', '.join(failed)} (see their cell.json)", file=sys.stderr)
+    print(f"-> {args.out}")
+    return 1 if failed else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m pipeline",
@@ -169,6 +193,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profiles", type=Path, metavar="FILE", help="TOML with extra [[profile]] reality profiles")
     p.add_argument("--workers", type=int, help="worker processes (default: one per core); results do not depend on it")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("sweep", help="train and evaluate a grid of DR levels x seeds; gaps per level, SRCC and MMRV")
+    p.add_argument(
+        "--config", required=True, type=Path, metavar="FILE", help="experiment config with a [sweep] section"
+    )
+    p.add_argument(
+        "--out", required=True, type=Path, metavar="DIR", help="output folder (a rerun skips finished cells)"
+    )
+    p.add_argument(
+        "--executor", choices=("process", "ray"), default="process", help="local process pool (default) or Ray"
+    )
+    p.add_argument("--address", help="join an existing Ray cluster (with --executor ray; default: start a local one)")
+    p.add_argument("--workers", type=int, help="process-pool workers (default: one per core)")
+    p.set_defaults(func=cmd_sweep)
     return parser
 
 

@@ -87,6 +87,20 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
+class SweepConfig:
+    levels: list = field(default_factory=lambda: ["none", "low", "medium"])
+    """DR levels: preset names, or numbers that scale the config's own randomisation ranges."""
+    seeds: list = field(default_factory=lambda: [1, 2])
+    """Training seeds; each level is trained once per seed."""
+    iterations: int = 0
+    """Training iterations per cell (0: train.iterations)."""
+    episodes: int = 50
+    """Paired evaluation episodes per target per cell."""
+    targets: list = field(default_factory=list)
+    """Evaluation targets (empty: all)."""
+
+
+@dataclass(frozen=True)
 class Config:
     experiment: ExperimentConfig
     randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
@@ -94,6 +108,7 @@ class Config:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    sweep: SweepConfig = field(default_factory=SweepConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -189,7 +204,23 @@ def validate(config: Config) -> Config:
     }.items():
         if not dims or not all(isinstance(d, int) and not isinstance(d, bool) and d > 0 for d in dims):
             raise ConfigError(f"{key}: expected a list of positive integers, got {dims!r}")
-    resolve(config.randomization.preset, config.randomization.ranges)  # raises ParamError naming the key
+    base = resolve(config.randomization.preset, config.randomization.ranges)  # raises ParamError naming the key
+    sweep = config.sweep
+    if not sweep.levels or not sweep.seeds:
+        raise ConfigError("sweep.levels and sweep.seeds must not be empty")
+    for level in sweep.levels:
+        if isinstance(level, str):
+            resolve(level, None)
+        elif isinstance(level, (int, float)) and not isinstance(level, bool):
+            base.scaled(float(level))
+        else:
+            raise ConfigError(f"sweep.levels: expected preset names or scale factors, got {level!r}")
+    if len({str(level) for level in sweep.levels}) != len(sweep.levels) or len(set(sweep.seeds)) != len(sweep.seeds):
+        raise ConfigError("sweep.levels and sweep.seeds must not repeat")
+    if not all(isinstance(s, int) and not isinstance(s, bool) for s in sweep.seeds):
+        raise ConfigError(f"sweep.seeds: expected integers, got {sweep.seeds!r}")
+    if sweep.iterations < 0 or sweep.episodes < 1:
+        raise ConfigError("sweep.iterations must be >= 0 and sweep.episodes >= 1")
     return config
 
 

@@ -130,3 +130,60 @@ def replay_error(trajectory_a: np.ndarray, trajectory_b: np.ndarray) -> float:
     if a.shape != b.shape:
         raise ValueError(f"trajectories differ in shape: {a.shape} vs {b.shape}")
     return float(np.sqrt(np.mean((a - b) ** 2)))
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks starting at 1, ties given their average rank."""
+    x = np.asarray(x, float)
+    order = np.argsort(x, kind="mergesort")
+    ranks = np.empty(len(x))
+    ranks[order] = np.arange(1, len(x) + 1)
+    for value in np.unique(x):
+        tied = x == value
+        ranks[tied] = ranks[tied].mean()
+    return ranks
+
+
+def pearson(x, y) -> float:
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if len(x) < 2 or np.std(x) == 0 or np.std(y) == 0:
+        return math.nan
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+def spearman(x, y) -> float:
+    """Sim-to-target rank correlation (SRCC): Pearson correlation of the ranks."""
+    return pearson(_ranks(x), _ranks(y))
+
+
+def mmrv(source, target) -> float:
+    """Mean maximum rank violation (Li et al., SIMPLER, 2024): for each policy i, the largest target
+    score difference |t_i - t_j| over the policies j that the source ranks the other way round,
+    averaged over policies. 0 = the source orders the policies exactly as the target does."""
+    s, t = np.asarray(source, float), np.asarray(target, float)
+    n = len(s)
+    if n < 2:
+        return math.nan
+    worst = np.zeros(n)
+    for i in range(n):
+        violated = (s[i] < s) != (t[i] < t)
+        if violated.any():
+            worst[i] = np.max(np.abs(t[i] - t)[violated])
+    return float(worst.mean())
+
+
+def hierarchical_gap(
+    pairs: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator, samples: int = BOOTSTRAP_SAMPLES
+) -> Estimate:
+    """Mean source-minus-target score over several policies (seeds), each with paired episodes.
+
+    The CI resamples policies, then episode pairs within each policy, so it carries the spread
+    across seeds as well as across episodes."""
+    gaps = [np.asarray(src, float) - np.asarray(tgt, float) for src, tgt in pairs]
+    value = float(np.mean([g.mean() for g in gaps]))
+    boot = np.empty(samples)
+    for b in range(samples):
+        picked = rng.integers(0, len(gaps), size=len(gaps))
+        boot[b] = np.mean([gaps[k][rng.integers(0, len(gaps[k]), size=len(gaps[k]))].mean() for k in picked])
+    low, high = _percentile_ci(boot, CONFIDENCE)
+    return Estimate(value, low, high)

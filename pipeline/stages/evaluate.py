@@ -193,8 +193,9 @@ def replay_rms(task, robot, contract, start: JointState, actions: np.ndarray, ba
 _WORKER: dict = {}
 
 
-def _init_worker(policy_dir: str) -> None:
-    torch.set_num_threads(1)  # one process per core: no thread oversubscription
+def _init_worker(policy_dir: str, set_threads: bool = True) -> None:
+    if set_threads:
+        torch.set_num_threads(1)  # one process per core: no thread oversubscription
     policy, contract = load_policy(Path(policy_dir))
     robot, task = check_contract(contract)
     _WORKER.update(policy=policy, robot=robot, task=task)
@@ -284,22 +285,27 @@ def evaluate(
     jobs = [(domain, sweep_episodes if domain.parameter else episodes) for domain in domains + sweep]
     frames, recorded = [None] * len(jobs), None
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+
+    def collect(k: int, results: dict) -> None:
+        nonlocal recorded
+        domain, n = jobs[k]
+        if domain.name == SOURCE:
+            recorded = (results["start"].take([0]), results["actions"][: results["length"][0], 0])
+        scores = metrics.normalised_score(results["return"], zero[n], max_return)
+        frames[k] = _episode_rows(domain, results, scores, seed)
+        bar.set_postfix(done=domain.name if not domain.parameter else domain.profile.name)
+        bar.update(n)
+
     # Domains are independent and each is seeded, so the table is the same for any worker count.
-    with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(str(policy_dir),)) as pool:
-        futures = {
-            pool.submit(_run_domain, domain, n, seed, domain.name == SOURCE): k for k, (domain, n) in enumerate(jobs)
-        }
-        for future in as_completed(futures):
-            k = futures[future]
-            domain, n = jobs[k]
-            results = future.result()
-            if domain.name == SOURCE:
-                recorded = (results["start"].take([0]), results["actions"][: results["length"][0], 0])
-            frames[k] = _episode_rows(
-                domain, results, metrics.normalised_score(results["return"], zero[n], max_return), seed
-            )
-            bar.set_postfix(done=domain.name if not domain.parameter else domain.profile.name)
-            bar.update(n)
+    if workers == 1:  # in this process (also what a sweep cell, itself a worker, uses)
+        _init_worker(str(policy_dir), set_threads=False)
+        for k, (domain, n) in enumerate(jobs):
+            collect(k, _run_domain(domain, n, seed, domain.name == SOURCE))
+    else:
+        with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(str(policy_dir),)) as pool:
+            futures = {pool.submit(_run_domain, d, n, seed, d.name == SOURCE): k for k, (d, n) in enumerate(jobs)}
+            for future in as_completed(futures):
+                collect(futures[future], future.result())
     bar.close()
     table = pd.concat(frames, ignore_index=True)
 

@@ -1,0 +1,215 @@
+"""Sweep stage: a grid of training configurations (DR levels x seeds), each cell trained with the
+train stage and evaluated with the evaluate stage into its own folder, then aggregated.
+
+    OUT/cells/<level>-seed<seed>/policy/   train output
+    OUT/cells/<level>-seed<seed>/eval/     evaluate output
+    OUT/cells/<level>-seed<seed>/cell.json written last: the cell is finished (or failed, with its error)
+    OUT/episodes.parquet                   every cell's episodes, with level and seed
+    OUT/summary.json                       per level: gap to each target with CIs across seeds and
+                                           episodes; per target: Pearson, Spearman (SRCC) and MMRV
+                                           between source and target scores across the policies
+
+Cells are resumable (a rerun skips finished cells and retries failed ones), run on a local process
+pool or on Ray, and give identical results whichever executor ran them: each cell is seeded and
+runs single-threaded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import traceback
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from pipeline import metrics
+from pipeline.artifacts import StageError, atomic_output
+from pipeline.config import Config
+
+EXECUTORS = ("process", "ray")
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    level: str | float
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.level}-seed{self.seed}"
+
+
+def cell_config(config: Config, cell: Cell) -> Config:
+    """The train config of one cell: the DR level (a preset, or a scale on the config's ranges) and seed."""
+    from randomization.distributions import resolve
+
+    if isinstance(cell.level, str):
+        randomization = dataclasses.replace(config.randomization, preset=cell.level, ranges={})
+    else:
+        scaled = resolve(config.randomization.preset, config.randomization.ranges).scaled(float(cell.level))
+        randomization = dataclasses.replace(config.randomization, preset="none", ranges=scaled.to_dict())
+    train = config.train
+    if config.sweep.iterations:
+        train = dataclasses.replace(train, iterations=config.sweep.iterations)
+    experiment = dataclasses.replace(config.experiment, seed=cell.seed)
+    return dataclasses.replace(config, experiment=experiment, randomization=randomization, train=train)
+
+
+def run_cell(config: Config, cell: Cell, cell_dir: Path) -> dict:
+    """Train and evaluate one cell into ``cell_dir`` (atomically); a failure is recorded, not raised."""
+    import torch
+
+    from pipeline.stages.evaluate import DEFAULT_TARGETS, evaluate
+    from pipeline.stages.train import train
+
+    torch.set_num_threads(1)  # the same arithmetic on any executor: identical results
+    cell_dir = Path(cell_dir)
+    shutil.rmtree(cell_dir, ignore_errors=True)  # a failed or interrupted earlier try
+    record = {"cell": cell.name, "level": cell.level, "seed": cell.seed}
+    with atomic_output(cell_dir) as tmp:
+        try:
+            trained = train(cell_config(config, cell), tmp / "policy", progress=False)
+            targets = config.sweep.targets or DEFAULT_TARGETS
+            evaluate(
+                tmp / "policy",
+                tmp / "eval",
+                targets=targets,
+                episodes=config.sweep.episodes,
+                sweeps=False,
+                progress=False,
+                workers=1,
+            )
+            record.update(status="ok", train=trained)
+        except Exception as exc:  # noqa: BLE001 (a failed cell must not stop the sweep)
+            record.update(status="failed", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc())
+        (tmp / "cell.json").write_text(json.dumps(record, indent=2))
+    return record
+
+
+def _finished(cell_dir: Path) -> dict | None:
+    path = cell_dir / "cell.json"
+    if not path.is_file():
+        return None
+    record = json.loads(path.read_text())
+    return record if record.get("status") == "ok" else None
+
+
+def _execute(
+    config: Config, cells: list[Cell], out: Path, executor: str, address: str | None, workers: int, progress: bool
+):
+    todo = [c for c in cells if _finished(out / "cells" / c.name) is None]
+    bar = tqdm(total=len(cells), initial=len(cells) - len(todo), desc="sweep cells", unit="cell", disable=not progress)
+    if not todo:
+        bar.close()
+        return
+    if executor == "ray":
+        import ray
+
+        if not ray.is_initialized():
+            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        remote = ray.remote(num_cpus=1)(run_cell)
+        pending = {remote.remote(config, c, str(out / "cells" / c.name)): c for c in todo}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            record = ray.get(done[0])
+            pending.pop(done[0])
+            bar.set_postfix(last=record["cell"], status=record["status"])
+            bar.update(1)
+    elif workers == 1:
+        for c in todo:
+            record = run_cell(config, c, out / "cells" / c.name)
+            bar.set_postfix(last=record["cell"], status=record["status"])
+            bar.update(1)
+    else:
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(workers) as pool:
+            futures = [pool.submit(run_cell, config, c, out / "cells" / c.name) for c in todo]
+            for future in as_completed(futures):
+                record = future.result()
+                bar.set_postfix(last=record["cell"], status=record["status"])
+                bar.update(1)
+    bar.close()
+
+
+def analyse(table: pd.DataFrame, cells: list[Cell], seed: int = 0) -> dict:
+    """Per level and target: the gap with a CI across seeds and episodes; per target: how well
+    source scores rank the sweep's policies as the target does."""
+    rng = np.random.default_rng(seed)
+    targets = [d for d in table["domain"].unique() if d != "mujoco"]
+    per_level = {}
+    for level in dict.fromkeys(str(c.level) for c in cells):
+        rows = table[table["level"] == level]
+        per_level[level] = {}
+        for target in targets:
+            pairs = []
+            for _, group in rows.groupby("seed"):
+                source = group[group["domain"] == "mujoco"].sort_values("episode")["normalised_score"].to_numpy()
+                tgt = group[group["domain"] == target].sort_values("episode")["normalised_score"].to_numpy()
+                if len(source) and len(source) == len(tgt):
+                    pairs.append((source, tgt))
+            if pairs:
+                success = rows[rows["domain"] == target]["success"]
+                per_level[level][target] = {
+                    "gap": metrics.hierarchical_gap(pairs, rng).as_dict(),
+                    "seeds": len(pairs),
+                    "target_success": metrics.wilson_interval(int(success.sum()), len(success)).as_dict(),
+                }
+    policies = table.groupby(["cell", "domain"])["normalised_score"].mean().unstack()
+    correlation = {}
+    for target in targets:
+        s, t = policies["mujoco"].to_numpy(), policies[target].to_numpy()
+        correlation[target] = {
+            "policies": len(s),
+            "pearson": metrics.pearson(s, t),
+            "spearman": metrics.spearman(s, t),
+            "mmrv": metrics.mmrv(s, t),
+            "source_scores": dict(zip(policies.index, s.tolist(), strict=True)),
+            "target_scores": dict(zip(policies.index, t.tolist(), strict=True)),
+        }
+    return {"levels": per_level, "correlation": correlation}
+
+
+def sweep(
+    config: Config,
+    out_dir: Path,
+    executor: str = "process",
+    address: str | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+) -> dict:
+    if executor not in EXECUTORS:
+        raise StageError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if address is not None and executor != "ray":
+        raise StageError("--address joins a Ray cluster: use it with --executor ray")
+    out = Path(out_dir)
+    cells = [Cell(level, seed) for level in config.sweep.levels for seed in config.sweep.seeds]
+    out.mkdir(parents=True, exist_ok=True)
+    workers = max(1, min(workers or os.cpu_count() or 1, len(cells)))
+    _execute(config, cells, out, executor, address, workers, progress)
+
+    frames, records = [], []
+    for c in cells:
+        path = out / "cells" / c.name / "cell.json"
+        record = json.loads(path.read_text()) if path.is_file() else {"cell": c.name, "status": "missing"}
+        records.append({k: v for k, v in record.items() if k != "traceback"})
+        if record.get("status") == "ok":
+            episodes = pd.read_parquet(out / "cells" / c.name / "eval" / "episodes.parquet")
+            frames.append(episodes.assign(cell=c.name, level=str(c.level), train_seed=c.seed))
+    if not frames:
+        raise StageError(f"every sweep cell failed; see {out}/cells/*/cell.json")
+    table = pd.concat(frames, ignore_index=True).drop(columns="seed").rename(columns={"train_seed": "seed"})
+    summary = {"experiment": config.experiment.name, "cells": records, **analyse(table, cells)}
+    # Each aggregate file replaces its predecessor in one rename: a rerun never leaves half of one.
+    tmp = out / f".episodes.parquet.tmp-{os.getpid()}"
+    table.to_parquet(tmp)
+    tmp.replace(out / "episodes.parquet")
+    tmp = out / f".summary.json.tmp-{os.getpid()}"
+    tmp.write_text(json.dumps(summary, indent=2, default=str))
+    tmp.replace(out / "summary.json")
+    return summary
