@@ -19,7 +19,12 @@ from tests.test_train import tiny
 
 def tiny_sweep(levels=("none", "low"), seeds=(1,)):
     config = tiny(iterations=2)
-    return dataclasses.replace(config, sweep=SweepConfig(levels=list(levels), seeds=list(seeds), iterations=2, episodes=3, targets=["pybullet", "proxy-mild"]))
+    return dataclasses.replace(
+        config,
+        sweep=SweepConfig(
+            levels=list(levels), seeds=list(seeds), iterations=2, episodes=3, targets=["pybullet", "proxy-mild"]
+        ),
+    )
 
 
 def _table(out):
@@ -114,7 +119,9 @@ def test_bad_sweep_config_is_refused(tmp_path):
     from pipeline.config import ConfigError, load_config
 
     path = tmp_path / "bad.toml"
-    path.write_text("[experiment]\nname='x'\ntask='cartpole_swingup'\nrobot='cartpole'\n[sweep]\nlevels=['none', 'extreme']\n")
+    path.write_text(
+        "[experiment]\nname='x'\ntask='cartpole_swingup'\nrobot='cartpole'\n[sweep]\nlevels=['none', 'extreme']\n"
+    )
     with pytest.raises(Exception, match="unknown preset 'extreme'"):
         load_config(path)
     path.write_text("[experiment]\nname='x'\ntask='cartpole_swingup'\nrobot='cartpole'\n[sweep]\nseeds=[]\n")
