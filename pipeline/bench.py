@@ -128,7 +128,7 @@ def bare_pinocchio_rate(robot, seconds: float = 2.0) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def proxy_rate(robot, profile, num_envs: int = 20, control_steps: int = 20) -> float:
+def proxy_rate(robot, profile, num_envs: int = 20, control_steps: int = 200) -> float:
     """Internal physics steps per second of the proxy at a profile (one environment's worth)."""
     from pipeline.sim import JointState
 

@@ -111,7 +111,8 @@ class PinocchioSimulator(Simulator):
         The friction torques are those that stop each joint within this step where they can,
         bounded by the friction level: the box-constrained problem that MuJoCo's frictionloss
         constraint and PyBullet's capped velocity motor solve. While every joint slides the answer
-        is -F sign(v + h a) (checked directly); otherwise projected Gauss-Seidel to convergence.
+        is -F sign(v + h a), while every one sticks it is the torque that stops them (both checked
+        directly); otherwise projected Gauss-Seidel to convergence.
         At rest a joint sticks instead of chattering.
         """
         model, data = self._models[i], self._datas[i]
@@ -123,6 +124,13 @@ class PinocchioSimulator(Simulator):
         v_next = v_free + dt * (minv @ tau)
         if np.all((np.sign(v_next) == np.sign(v_free)) | (bound == 0.0)):
             return tau, minv
+        # Every joint with friction sticking is the other closed form: the torques that stop them.
+        f = bound > 0
+        stick = np.zeros_like(tau)
+        stick[f] = np.linalg.solve(minv[np.ix_(f, f)], -v_free[f] / dt)
+        if np.all(np.abs(stick[f]) <= bound[f]):
+            return stick, minv
+        tau = np.clip(stick, -bound, bound)  # a warm start for the mixed case
         for _ in range(100):
             previous = tau.copy()
             for j in np.flatnonzero(bound):
