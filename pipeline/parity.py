@@ -31,7 +31,7 @@ from itertools import combinations
 
 import numpy as np
 
-from pipeline.sim import BACKENDS, JointState, make_simulator
+from pipeline.sim import BACKENDS, JointState, make_simulator, simulator_class
 from randomization import PARAM_FIELDS, ParamBatch, PhysicsParams
 from robots import Robot
 
@@ -259,7 +259,9 @@ def run_parity(
     for c, (condition, params) in enumerate(conditions.items()):
         state, torque = sample_states(robot, samples, np.random.default_rng([seed, c]))
         for pair in combinations(backends, 2):
-            pair_params, dropped = restrict(params, _supported(pair[0]) & _supported(pair[1]))
+            pair_params, dropped = restrict(
+                params, simulator_class(pair[0]).supported_params & simulator_class(pair[1]).supported_params
+            )
             rows.append(_accel_row(robot, condition, pair, pair_params, dropped, state, torque))
             # The same draw for every pair; the reference torques use the pair's own parameters.
             rollout = make_rollout(robot, pair_params, duration_s, np.random.default_rng([seed, c, 2]))
@@ -288,14 +290,6 @@ def _touches_limit(robot: Robot, trajectory: np.ndarray) -> bool:
     lower, upper = robot.position_limits()
     margin = 1e-3 * np.where(np.isfinite(upper - lower), upper - lower, 1.0)
     return bool(np.any(trajectory <= lower + margin) or np.any(trajectory >= upper - margin))
-
-
-def _supported(backend: str) -> frozenset[str]:
-    if backend == "pybullet":
-        from pipeline.sim.pybullet_backend import PybulletSimulator
-
-        return PybulletSimulator.supported_params
-    return frozenset(PARAM_FIELDS)
 
 
 def format_table(robot: Robot, rows: list[ParityRow]) -> str:

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -165,9 +165,6 @@ class ParamBatch:
                     getattr(batch, name)[i, names.index(key)] = value
         batch.validate(robot)
         return batch
-
-    def take(self, ids: np.ndarray) -> ParamBatch:
-        return replace(self, **{name: getattr(self, name)[ids] for name in PARAM_FIELDS})
 
     def non_nominal(self) -> tuple[str, ...]:
         """Fields that differ from nominal in any environment."""

@@ -91,9 +91,6 @@ class Robot:
         joints = self.joints
         return np.array([j.lower for j in joints]), np.array([j.upper for j in joints])
 
-    def is_continuous(self) -> np.ndarray:
-        return np.array([j.type == "continuous" for j in self.joints])
-
 
 def _per_joint(table: dict, names: tuple[str, ...], key: str, where: str, default: float | None) -> tuple[float, ...]:
     unknown = set(table) - set(names)

@@ -3,34 +3,38 @@
 from pipeline.sim.base import JointState, Simulator, UnsupportedParamError
 
 BACKENDS = ("mujoco", "pybullet", "pinocchio")
+"""The backends that parity compares; 'proxy' (Pinocchio through a reality profile) builds on the last."""
 
 
-def make_simulator(backend: str, robot, num_envs: int, profile=None) -> Simulator:
-    """Build a backend by name ('proxy' takes a RealityProfile); engines are imported only when asked for."""
+def simulator_class(backend: str) -> type[Simulator]:
+    """The Simulator class of a backend by name; engines are imported only when asked for."""
     if backend == "mujoco":
         from pipeline.sim.mujoco_backend import MujocoSimulator
 
-        return MujocoSimulator(robot, num_envs)
+        return MujocoSimulator
     if backend == "pybullet":
         from pipeline.sim.pybullet_backend import PybulletSimulator
 
-        return PybulletSimulator(robot, num_envs)
+        return PybulletSimulator
     if backend == "pinocchio":
         from pipeline.sim.pinocchio_backend import PinocchioSimulator
 
-        return PinocchioSimulator(robot, num_envs)
+        return PinocchioSimulator
     if backend == "proxy":
         from pipeline.sim.proxy_backend import ProxySimulator
+
+        return ProxySimulator
+    raise ValueError(f"unknown backend {backend!r}; choose from {', '.join((*BACKENDS, 'proxy'))}")
+
+
+def make_simulator(backend: str, robot, num_envs: int, profile=None) -> Simulator:
+    """Build a backend by name ('proxy' takes a RealityProfile, nominal by default)."""
+    cls = simulator_class(backend)
+    if backend == "proxy":
         from randomization.profiles import PROFILES
 
-        return ProxySimulator(robot, num_envs, profile or PROFILES["nominal"])
-    raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
+        return cls(robot, num_envs, profile or PROFILES["nominal"])
+    return cls(robot, num_envs)
 
 
-__all__ = [
-    "BACKENDS",
-    "JointState",
-    "Simulator",
-    "UnsupportedParamError",
-    "make_simulator",
-]
+__all__ = ["BACKENDS", "JointState", "Simulator", "UnsupportedParamError", "make_simulator", "simulator_class"]

@@ -104,8 +104,15 @@ def _execute(
 ):
     todo = [c for c in cells if _finished(out / "cells" / c.name) is None]
     bar = tqdm(total=len(cells), initial=len(cells) - len(todo), desc="sweep cells", unit="cell", disable=not progress)
+    for record in _records(config, todo, out, executor, address, workers):
+        bar.set_postfix(last=record["cell"], status=record["status"])
+        bar.update(1)
+    bar.close()
+
+
+def _records(config: Config, todo: list[Cell], out: Path, executor: str, address: str | None, workers: int):
+    """Run the cells on the chosen executor, yielding each cell's record as it finishes."""
     if not todo:
-        bar.close()
         return
     if executor == "ray":
         import ray
@@ -113,28 +120,20 @@ def _execute(
         if not ray.is_initialized():
             ray.init(address=address, include_dashboard=False, log_to_driver=False)
         remote = ray.remote(num_cpus=1)(run_cell)
-        pending = {remote.remote(config, c, str(out / "cells" / c.name)): c for c in todo}
+        pending = [remote.remote(config, c, str(out / "cells" / c.name)) for c in todo]
         while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            record = ray.get(done[0])
-            pending.pop(done[0])
-            bar.set_postfix(last=record["cell"], status=record["status"])
-            bar.update(1)
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
     elif workers == 1:
         for c in todo:
-            record = run_cell(config, c, out / "cells" / c.name)
-            bar.set_postfix(last=record["cell"], status=record["status"])
-            bar.update(1)
+            yield run_cell(config, c, out / "cells" / c.name)
     else:
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         with ProcessPoolExecutor(workers) as pool:
             futures = [pool.submit(run_cell, config, c, out / "cells" / c.name) for c in todo]
             for future in as_completed(futures):
-                record = future.result()
-                bar.set_postfix(last=record["cell"], status=record["status"])
-                bar.update(1)
-    bar.close()
+                yield future.result()
 
 
 def analyse(table: pd.DataFrame, cells: list[Cell], seed: int = 0) -> dict:

@@ -102,10 +102,6 @@ class Task(ABC):
         )
 
 
-def wrap_to_pi(angle: np.ndarray) -> np.ndarray:
-    return (angle + np.pi) % (2 * np.pi) - np.pi
-
-
 def term(name: str, scale, noise_std) -> ObsTerm:
     scale = tuple(float(v) for v in np.atleast_1d(scale))
     noise = tuple(float(v) for v in np.broadcast_to(np.atleast_1d(noise_std), (len(scale),)))

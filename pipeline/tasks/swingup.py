@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.sim import JointState
-from pipeline.tasks.base import StepContext, Task, term, wrap_to_pi
+from pipeline.sim.base import wrap_to_pi
+from pipeline.tasks.base import StepContext, Task, term
 
 SLIDER, HINGE = 0, 1
 
