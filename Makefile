@@ -12,7 +12,7 @@ STAMP := $(VENV)/.installed
 ROBOTS := cartpole acrobot panda
 RUNS := runs
 
-.PHONY: help venv test lint format parity train sweep evaluate pipeline clean bench-train bench-eval
+.PHONY: help venv test lint format parity train sweep evaluate report pipeline view regress baseline clean bench-train bench-eval
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -45,30 +45,68 @@ $(RUNS)/parity/%.json: $(STAMP) robots/%/robot.toml $(wildcard robots/*/*.urdf)
 
 parity: $(foreach r,$(ROBOTS),$(RUNS)/parity/$(r).json) ## backend parity for every shipped robot (runs/parity/*.json)
 
-# Stages over files, for EXP=<experiment> (pipeline/configs/$(EXP).toml). Each stage writes its
-# folder atomically; the summary.json inside is the make target.
+# Stages over files, for EXP=<experiment> (pipeline/configs/$(EXP).toml): train -> sweep -> evaluate
+# -> report. Each stage writes its folder atomically and the file it writes last is the make target,
+# so `make` reruns a stage only when its config, its inputs or the code it runs changed.
 EXP ?= cartpole
 EXECUTOR ?= process
 RUN := $(RUNS)/$(EXP)
+CONFIG := pipeline/configs/$(EXP).toml
+SIM_CODE := $(wildcard pipeline/sim/*.py pipeline/tasks/*.py robots/*.py robots/*/*.urdf robots/*/*.toml randomization/*.py pipeline/policy_io.py)
+TRAIN_CODE := $(SIM_CODE) $(wildcard pipeline/train/*.py pipeline/stages/train.py pipeline/config.py)
+EVAL_CODE := $(SIM_CODE) $(wildcard pipeline/stages/evaluate.py pipeline/rollout.py pipeline/metrics.py pipeline/parity.py)
+REPORT_CODE := $(wildcard reports/*.py reports/templates/* pipeline/stages/report.py)
 
-$(RUN)/policy/summary.json: $(STAMP) pipeline/configs/$(EXP).toml
+$(RUN)/policy/summary.json: $(STAMP) $(CONFIG) $(TRAIN_CODE)
 	rm -rf $(RUN)/policy
-	$(PY) -m pipeline train --config pipeline/configs/$(EXP).toml --out $(RUN)/policy
+	$(PY) -m pipeline train --config $(CONFIG) --out $(RUN)/policy
 
-$(RUN)/eval/summary.json: $(RUN)/policy/summary.json
+$(RUN)/eval/summary.json: $(RUN)/policy/summary.json $(EVAL_CODE)
 	rm -rf $(RUN)/eval
 	$(PY) -m pipeline evaluate --policy $(RUN)/policy --out $(RUN)/eval
 
-$(RUN)/sweep/summary.json: $(STAMP) pipeline/configs/$(EXP).toml
-	$(PY) -m pipeline sweep --config pipeline/configs/$(EXP).toml --out $(RUN)/sweep --executor $(EXECUTOR)
+# A sweep resumes its finished cells after an interruption (no summary.json yet), but starts over
+# when a finished sweep is out of date (its summary.json is older than the config or the code).
+$(RUN)/sweep/summary.json: $(STAMP) $(CONFIG) $(TRAIN_CODE) $(EVAL_CODE) pipeline/stages/sweep.py
+	@if [ -f $@ ]; then echo "sweep out of date: starting over"; rm -rf $(RUN)/sweep; fi
+	$(PY) -m pipeline sweep --config $(CONFIG) --out $(RUN)/sweep --executor $(EXECUTOR)
+
+$(RUN)/report/index.html: $(RUN)/eval/summary.json $(RUN)/sweep/summary.json $(REPORT_CODE)
+	$(PY) -m pipeline report --in $(RUN)/eval $(RUN)/sweep --out $(RUN)/report
 
 train: $(RUN)/policy/summary.json ## train EXP (default cartpole) into runs/EXP/policy
-sweep: $(RUN)/sweep/summary.json ## DR levels x seeds for EXP into runs/EXP/sweep (resumable; EXECUTOR=ray for Ray)
+sweep: $(RUN)/sweep/summary.json ## DR levels x seeds for EXP into runs/EXP/sweep (EXECUTOR=ray for Ray)
 evaluate: $(RUN)/eval/summary.json ## evaluate EXP's policy in every target into runs/EXP/eval
+report: $(RUN)/report/index.html ## HTML report + Rerun recording of EXP into runs/EXP/report
 
-# The pipeline grows with its stages: parity, train, evaluate today (sweep and report to come).
-pipeline: parity evaluate ## run the default experiment end to end
-	@echo "pipeline done: parity in $(RUNS)/parity/, policy in $(RUN)/policy/, evaluation in $(RUN)/eval/summary.json"
+pipeline: parity report ## run the default experiment end to end: parity, train, sweep, evaluate, report
+	@echo "pipeline done. Report: $(abspath $(RUN)/report/index.html)"
+	@echo "Recording: $(RUN)/report/recording.rrd (make view)"
+
+view: $(RUN)/report/index.html ## open EXP's recording in the Rerun viewer (the bundled web viewer without a display)
+	$(VENV)/bin/rerun $(if $(DISPLAY),,--web-viewer) $(RUN)/report/recording.rrd
+
+# The CI regression gate: a small deterministic config per shipped robot (pipeline/configs/regress/),
+# trained, evaluated and compared with reports/baselines/<robot>-regress.json.
+REGRESS := $(RUNS)/regress
+REGRESS_EVAL_ARGS := --episodes 50 --no-sweeps --seed 0
+REGRESS_EVALS := $(foreach r,$(ROBOTS),$(REGRESS)/$(r)/eval/summary.json)
+# Pattern-rule outputs are intermediate to make, which would delete them after use: keep them.
+.SECONDARY: $(REGRESS_EVALS) $(foreach r,$(ROBOTS),$(REGRESS)/$(r)/policy/summary.json)
+
+$(REGRESS)/%/policy/summary.json: pipeline/configs/regress/%.toml $(STAMP) $(TRAIN_CODE)
+	rm -rf $(REGRESS)/$*/policy
+	$(PY) -m pipeline train --config $< --out $(REGRESS)/$*/policy
+
+$(REGRESS)/%/eval/summary.json: $(REGRESS)/%/policy/summary.json $(EVAL_CODE)
+	rm -rf $(REGRESS)/$*/eval
+	$(PY) -m pipeline evaluate --policy $(REGRESS)/$*/policy --out $(REGRESS)/$*/eval $(REGRESS_EVAL_ARGS)
+
+regress: $(REGRESS_EVALS) ## CI gate: fail when a transfer gap grew against reports/baselines (summary: runs/regress/summary.md)
+	$(PY) -m pipeline regress --eval $(dir $(REGRESS_EVALS)) --summary $(REGRESS)/summary.md
+
+baseline: $(REGRESS_EVALS) ## rewrite reports/baselines/*.json from the regression configs (commit them)
+	$(PY) -m pipeline baseline --eval $(dir $(REGRESS_EVALS))
 
 bench-eval: $(RUNS)/cartpole/policy/summary.json ## benchmark: 100 paired cartpole episodes, proxy vs bare Pinocchio
 	$(PY) -m pipeline.bench eval --policy $(RUNS)/cartpole/policy

@@ -73,7 +73,9 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
-def write_manifest(folder: Path, seeds: dict, config: dict, inputs: dict | None = None) -> None:
+def write_manifest(
+    folder: Path, seeds: dict, config: dict, inputs: dict | None = None, timings: dict | None = None
+) -> None:
     manifest = {
         "git_commit": git_commit(),
         "packages": package_versions(),
@@ -82,5 +84,6 @@ def write_manifest(folder: Path, seeds: dict, config: dict, inputs: dict | None 
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "config": config,
         "inputs": inputs or {},
+        "timings": timings or {},
     }
     (folder / "manifest.json").write_text(json.dumps(manifest, indent=2))

@@ -11,10 +11,12 @@ from pipeline.artifacts import StageError
 from pipeline.config import ConfigError
 from pipeline.policy_io import ContractError
 from randomization import ParamError
+from reports.gate import GateError
+from reports.inputs import ReportError
 from robots import RobotError
 
 # Errors a user can cause: one readable line and exit code 2, never a traceback.
-USER_ERRORS = (RobotError, ParamError, ConfigError, StageError, ContractError)
+USER_ERRORS = (RobotError, ParamError, ConfigError, StageError, ContractError, ReportError, GateError)
 
 
 def _add_robot_args(parser: argparse.ArgumentParser) -> None:
@@ -42,7 +44,7 @@ def cmd_robots(args: argparse.Namespace) -> int:
 
 def cmd_parity(args: argparse.Namespace) -> int:
     import robots
-    from pipeline.parity import format_table, run_parity
+    from pipeline.parity import format_table, parity_json, run_parity
 
     robot = robots.resolve(args.robot, args.urdf)
     for note in robot.urdf.notes:
@@ -50,20 +52,9 @@ def cmd_parity(args: argparse.Namespace) -> int:
     rows = run_parity(robot, samples=args.samples, seed=args.seed, duration_s=args.duration)
     print(format_table(robot, rows))
     if args.json is not None:
-        payload = [
-            {
-                "condition": r.condition,
-                "check": r.check,
-                "pair": list(r.pair),
-                "error": r.error,
-                "tolerance": r.tolerance,
-                "dropped": list(r.dropped),
-            }
-            for r in rows
-        ]
         args.json.parent.mkdir(parents=True, exist_ok=True)
         tmp = args.json.with_suffix(args.json.suffix + ".tmp")
-        tmp.write_text(json.dumps({"robot": robot.name, "rows": payload}, indent=2))
+        tmp.write_text(json.dumps(parity_json(robot, rows), indent=2))
         tmp.replace(args.json)
     failed = [r for r in rows if not r.passed]
     if failed:
@@ -141,6 +132,54 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from pipeline.stages.report import report
+
+    index = report(args.inputs, args.out, baselines_dir=args.baselines, recording=not args.no_recording)
+    print(f"report: {index}")
+    recording = index.parent / "recording.rrd"
+    if recording.is_file():
+        print(f"recording: {recording} (open with `make view`)")
+    return 0
+
+
+def cmd_regress(args: argparse.Namespace) -> int:
+    from reports.gate import compare, format_markdown, load_baseline
+
+    results = []
+    for eval_dir in args.eval:
+        summary = json.loads((eval_dir / "summary.json").read_text()) if (eval_dir / "summary.json").is_file() else {}
+        name = summary.get("experiment")
+        if not name:
+            raise GateError(f"{eval_dir}: not an evaluate output (no summary.json with an experiment name)")
+        results.append(compare(load_baseline(args.baselines / f"{name}.json"), eval_dir, delta=args.delta))
+    text = format_markdown(results)
+    print(text)
+    if args.summary is not None:
+        args.summary.parent.mkdir(parents=True, exist_ok=True)
+        args.summary.write_text(text + "\n")
+    if not all(r.passed for r in results):
+        failed = [r.experiment for r in results if not r.passed]
+        print(f"regression gate FAILED: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_baseline(args: argparse.Namespace) -> int:
+    from reports.gate import make_baseline
+
+    args.baselines.mkdir(parents=True, exist_ok=True)
+    for eval_dir in args.eval:
+        baseline = make_baseline(eval_dir)
+        path = args.baselines / f"{baseline['experiment']}.json"
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(baseline, indent=1) + "\n")
+        tmp.replace(path)
+        gaps = ", ".join(f"{t} {v['gap']['value']:+.3f}" for t, v in baseline["targets"].items())
+        print(f"rewrote baseline {path}: source success {baseline['source']['success']:.0%}; {gaps}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m pipeline",
@@ -207,6 +246,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--address", help="join an existing Ray cluster (with --executor ray; default: start a local one)")
     p.add_argument("--workers", type=int, help="process-pool workers (default: one per core)")
     p.set_defaults(func=cmd_sweep)
+
+    from reports.gate import BASELINES_DIR, DELTA
+
+    p = sub.add_parser("report", help="build a self-contained HTML report (and a Rerun recording) from outputs")
+    p.add_argument(
+        "--in",
+        dest="inputs",
+        required=True,
+        nargs="+",
+        type=Path,
+        metavar="DIR",
+        help="evaluate or sweep output folder(s); the first one's policy gives the trajectories",
+    )
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="report folder (replaced when done)")
+    p.add_argument(
+        "--baselines",
+        type=Path,
+        default=BASELINES_DIR,
+        metavar="DIR",
+        help="committed baselines <experiment>.json for pass/fail (default: reports/baselines)",
+    )
+    p.add_argument("--no-recording", action="store_true", help="skip the Rerun recording")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("regress", help="the CI gate: fail when a transfer gap grew against its committed baseline")
+    p.add_argument("--eval", required=True, nargs="+", type=Path, metavar="DIR", help="evaluate output folder(s)")
+    p.add_argument("--baselines", type=Path, default=BASELINES_DIR, metavar="DIR", help="default: reports/baselines")
+    p.add_argument(
+        "--delta",
+        type=float,
+        default=DELTA,
+        help=f"margin on the gap increase, normalised score (default {DELTA})",
+    )
+    p.add_argument("--summary", type=Path, metavar="FILE", help="also write the markdown summary here")
+    p.set_defaults(func=cmd_regress)
+
+    p = sub.add_parser("baseline", help="rewrite the committed baselines from evaluate outputs")
+    p.add_argument("--eval", required=True, nargs="+", type=Path, metavar="DIR", help="evaluate output folder(s)")
+    p.add_argument("--baselines", type=Path, default=BASELINES_DIR, metavar="DIR", help="default: reports/baselines")
+    p.set_defaults(func=cmd_baseline)
     return parser
 
 

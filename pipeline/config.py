@@ -96,6 +96,8 @@ class SweepConfig:
     """Training iterations per cell (0: train.iterations)."""
     episodes: int = 50
     """Paired evaluation episodes per target per cell."""
+    robustness_episodes: int = 10
+    """Episodes per robustness-sweep point per cell, for the report's per-level curves (0: none)."""
     targets: list = field(default_factory=list)
     """Evaluation targets (empty: all)."""
 
@@ -219,8 +221,8 @@ def validate(config: Config) -> Config:
         raise ConfigError("sweep.levels and sweep.seeds must not repeat")
     if not all(isinstance(s, int) and not isinstance(s, bool) for s in sweep.seeds):
         raise ConfigError(f"sweep.seeds: expected integers, got {sweep.seeds!r}")
-    if sweep.iterations < 0 or sweep.episodes < 1:
-        raise ConfigError("sweep.iterations must be >= 0 and sweep.episodes >= 1")
+    if sweep.iterations < 0 or sweep.episodes < 1 or sweep.robustness_episodes < 0:
+        raise ConfigError("sweep.iterations and sweep.robustness_episodes must be >= 0 and sweep.episodes >= 1")
     return config
 
 

@@ -269,6 +269,27 @@ def run_parity(
     return rows
 
 
+def parity_json(robot: Robot, rows: list[ParityRow]) -> dict:
+    """The table as JSON (``runs/parity/<robot>.json`` and ``parity.json`` in an evaluate output)."""
+    return {
+        "robot": robot.name,
+        "passed": all(r.passed for r in rows),
+        "rows": [
+            {
+                "condition": r.condition,
+                "check": r.check,
+                "pair": list(r.pair),
+                "error": r.error,
+                "tolerance": r.tolerance,
+                "passed": r.passed,
+                "dropped": list(r.dropped),
+                "note": r.note,
+            }
+            for r in rows
+        ],
+    }
+
+
 def explicit_damping_warnings(robot: Robot, params: PhysicsParams) -> list[str]:
     """Joints whose damping PyBullet's explicit integration cannot take at this timestep.
 

@@ -32,8 +32,9 @@ def run_episodes(
 
     Returns per episode: return, length, success, diverged, termination (one of TERMINATIONS),
     torque_saturation (fraction of control steps with an actuator at its limit), action_smoothness
-    (mean |a_t - a_t-1|); with ``record``, also start (JointState), joint_pos (T, N, J) and
-    actions (T, N, A).
+    (mean |a_t - a_t-1|); with ``record``, also start (JointState), joint_pos (T, N, J), actions
+    (T, N, A) and reward (T, N), each at the state a step reached. Steps past an episode's length
+    belong to the next episode of that environment (it resets itself); cut them at ``length``.
     """
     env = TaskEnv(task, sim, randomization, seed, quantization, jitter_substeps)
     n = env.n
@@ -47,7 +48,7 @@ def run_episodes(
     saturated = np.zeros(n)
     smoothness = np.zeros(n)
     finished = np.zeros(n, dtype=bool)
-    positions, actions = [], []
+    positions, actions, rewards = [], [], []
     obs, _ = env.observe()
     start = env.state
     previous = np.zeros((n, env.contract.num_actions))
@@ -61,7 +62,8 @@ def run_episodes(
         smoothness[live] += np.abs(action - previous)[live].mean(axis=1)
         previous = action
         if record:
-            positions.append(env.sim.state().joint_pos.copy())
+            positions.append(result.joint_pos)
+            rewards.append(result.reward.copy())
         ids = result.episodes["env"]
         first = ~finished[ids]
         for key in ("return", "length", "success", "diverged"):
@@ -82,6 +84,7 @@ def run_episodes(
         out["start"] = start
         out["joint_pos"] = np.array(positions)
         out["actions"] = np.array(actions)
+        out["reward"] = np.array(rewards)
     return out
 
 

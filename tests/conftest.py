@@ -1,4 +1,5 @@
-"""Shared fixtures: tiny robots built from inline URDF strings, and the registered robots."""
+"""Shared fixtures: tiny robots built from inline URDF strings, the registered robots, and one tiny
+trained cart-pole policy with its evaluations (shared by the evaluate, report and gate tests)."""
 
 from __future__ import annotations
 
@@ -55,3 +56,24 @@ def tree_robot(write_urdf) -> robots.Robot:
 
 
 ROBOT_NAMES = robots.available()
+
+
+@pytest.fixture(scope="session")
+def policy_dir(tmp_path_factory):
+    """A cart-pole policy after 2 tiny PPO iterations: real files, not a good policy."""
+    from pipeline.stages.train import train
+    from tests.test_train import tiny
+
+    out = tmp_path_factory.mktemp("policy") / "cartpole"
+    train(tiny(iterations=2), out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def evaluated(policy_dir, tmp_path_factory):
+    """(folder, summary) of a small evaluation of ``policy_dir`` with seed 0, robustness sweeps included."""
+    from pipeline.stages.evaluate import evaluate
+
+    out = tmp_path_factory.mktemp("eval") / "run"
+    summary = evaluate(policy_dir, out, episodes=6, seed=0, sweep_episodes=2, progress=False, workers=2)
+    return out, summary

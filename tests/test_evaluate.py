@@ -13,23 +13,7 @@ import pytest
 from pipeline.policy_io import ContractError
 from pipeline.stages import evaluate as evaluate_stage
 from pipeline.stages.evaluate import DEFAULT_TARGETS, evaluate
-from pipeline.stages.train import train
 from randomization.profiles import PROFILES, ROBUSTNESS_GRID
-from tests.test_train import tiny
-
-
-@pytest.fixture(scope="module")
-def policy_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("policy") / "cartpole"
-    train(tiny(iterations=2), out, progress=False)
-    return out
-
-
-@pytest.fixture(scope="module")
-def evaluated(policy_dir, tmp_path_factory):
-    out = tmp_path_factory.mktemp("eval") / "run"
-    summary = evaluate(policy_dir, out, episodes=6, seed=0, sweep_episodes=2, progress=False, workers=2)
-    return out, summary
 
 
 def test_outputs_cover_every_target_with_gaps_and_cis(evaluated):
@@ -167,3 +151,24 @@ def test_evaluation_needs_no_rsl_rl(policy_dir, tmp_path):
 def test_unknown_target_is_a_clear_error(policy_dir, tmp_path):
     result = _cli("--policy", policy_dir, "--out", tmp_path / "out", "--targets", "gazebo")
     assert result.returncode == 2 and "unknown target 'gazebo'" in result.stderr
+
+
+def test_trajectories_parity_and_urdf_travel_with_the_numbers(evaluated):
+    out, summary = evaluated
+    episodes = pd.read_parquet(out / "episodes.parquet")
+    traj = pd.read_parquet(out / "trajectories.parquet")
+    assert set(traj["domain"]) == {"mujoco", *summary["targets"]}
+    assert {"q/slider", "q/hinge", "a/slider", "reward", "time_s"} <= set(traj.columns)
+    lengths = traj.groupby(["domain", "episode"]).size()
+    for (domain, episode), n in lengths.items():
+        row = episodes[(episodes["domain"] == domain) & (episodes["episode"] == episode)]
+        assert int(row["length"].iloc[0]) == n
+        rewards = traj[(traj["domain"] == domain) & (traj["episode"] == episode)]["reward"].sum()
+        assert rewards == pytest.approx(float(row["return"].iloc[0]), rel=1e-9, abs=1e-9)
+    # Paired: the nominal proxy retraces the source episode step by step.
+    source = traj[(traj["domain"] == "mujoco") & (traj["episode"] == 0)]
+    proxy = traj[(traj["domain"] == "proxy-nominal") & (traj["episode"] == 0)]
+    assert abs(source["q/hinge"].to_numpy() - proxy["q/hinge"].to_numpy()).max() < 1e-6
+    parity = json.loads((out / "parity.json").read_text())
+    assert parity["robot"] == "cartpole" and parity["passed"] and summary["parity_passed"]
+    assert "<robot" in (out / "robot.urdf").read_text()

@@ -22,7 +22,12 @@ def tiny_sweep(levels=("none", "low"), seeds=(1,)):
     return dataclasses.replace(
         config,
         sweep=SweepConfig(
-            levels=list(levels), seeds=list(seeds), iterations=2, episodes=3, targets=["pybullet", "proxy-mild"]
+            levels=list(levels),
+            seeds=list(seeds),
+            iterations=2,
+            episodes=3,
+            robustness_episodes=0,
+            targets=["pybullet", "proxy-mild"],
         ),
     )
 

@@ -7,7 +7,10 @@ Pinocchio reality proxy at each profile; plus per-parameter robustness sweeps in
 
 Outputs (written through a temporary folder): ``episodes.parquet`` (one row per episode),
 ``summary.json`` (per target: score and success with CIs, gap and ratio with CIs; robustness
-curves with AUC and breaking point; open-loop replay errors) and ``manifest.json``.
+curves with AUC and breaking point; open-loop replay errors), ``trajectories.parquet`` (the first
+few paired episodes step by step in every domain: joint positions, actions, rewards),
+``parity.json`` (the backend parity table for this robot, checked before any gap is reported),
+``robot.urdf`` (for rendering) and ``manifest.json``. The report reads these files alone.
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
+import time
 import tomllib
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -28,6 +33,7 @@ from tqdm import tqdm
 import robots
 from pipeline import metrics
 from pipeline.artifacts import StageError, atomic_output, write_manifest
+from pipeline.parity import parity_json, run_parity
 from pipeline.policy_io import ContractError, PolicyContract
 from pipeline.rollout import run_episodes, zero_action_policy
 from pipeline.sim import JointState, make_simulator
@@ -37,6 +43,8 @@ from randomization.distributions import DomainRandomization, resolve
 from randomization.profiles import PROFILES, ROBUSTNESS_GRID, RealityProfile
 
 SOURCE = "mujoco"
+TRAJECTORY_EPISODES = 3
+"""Paired episodes per domain saved step by step, for overlays and recordings."""
 DEFAULT_TARGETS = ("mujoco-dr", "pybullet", *(f"proxy-{name}" for name in PROFILES))
 
 
@@ -235,6 +243,27 @@ def _episode_rows(domain: Domain, results: dict, scores: np.ndarray, seed: int) 
     )
 
 
+def _trajectory_rows(domain: Domain, results: dict, contract: PolicyContract, episodes: int) -> pd.DataFrame:
+    """Long table: one row per (episode, control step) with ``q/<joint>``, ``a/<actuated>``, reward."""
+    frames = []
+    for episode in range(min(episodes, len(results["length"]))):
+        length = int(results["length"][episode])
+        frame = {
+            "domain": domain.name,
+            "backend": domain.backend,
+            "episode": episode,
+            "step": np.arange(length),
+            "time_s": (np.arange(length) + 1) * contract.control_dt_s,
+            "reward": results["reward"][:length, episode],
+        }
+        for j, joint in enumerate(contract.joint_names):
+            frame[f"q/{joint}"] = results["joint_pos"][:length, episode, j]
+        for a, joint in enumerate(contract.actuated):
+            frame[f"a/{joint}"] = results["actions"][:length, episode, a]
+        frames.append(pd.DataFrame(frame))
+    return pd.concat(frames, ignore_index=True)
+
+
 def _target_summary(source: pd.DataFrame, target: pd.DataFrame, rng) -> dict:
     s, t = source["normalised_score"].to_numpy(), target["normalised_score"].to_numpy()
     mean = metrics.bootstrap_mean(t, rng)
@@ -272,6 +301,7 @@ def evaluate(
     if out_dir.exists():
         raise StageError(f"{out_dir} already exists; choose another --out or delete it")
 
+    started = time.perf_counter()
     total = episodes * len(domains) + sweep_episodes * len(sweep)
     bar = tqdm(total=total, desc=f"evaluate {contract.task}", unit="ep", disable=not progress)
     max_return = float(task.episode_steps)
@@ -283,7 +313,7 @@ def evaluate(
         zero[n] = baseline["return"]
 
     jobs = [(domain, sweep_episodes if domain.parameter else episodes) for domain in domains + sweep]
-    frames, recorded = [None] * len(jobs), None
+    frames, recorded, trajectories = [None] * len(jobs), None, [None] * len(domains)
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
 
     def collect(k: int, results: dict) -> None:
@@ -291,6 +321,8 @@ def evaluate(
         domain, n = jobs[k]
         if domain.name == SOURCE:
             recorded = (results["start"].take([0]), results["actions"][: results["length"][0], 0])
+        if k < len(domains):
+            trajectories[k] = _trajectory_rows(domain, results, contract, TRAJECTORY_EPISODES)
         scores = metrics.normalised_score(results["return"], zero[n], max_return)
         frames[k] = _episode_rows(domain, results, scores, seed)
         bar.set_postfix(done=domain.name if not domain.parameter else domain.profile.name)
@@ -300,10 +332,10 @@ def evaluate(
     if workers == 1:  # in this process (also what a sweep cell, itself a worker, uses)
         _init_worker(str(policy_dir), set_threads=False)
         for k, (domain, n) in enumerate(jobs):
-            collect(k, _run_domain(domain, n, seed, domain.name == SOURCE))
+            collect(k, _run_domain(domain, n, seed, not domain.parameter))
     else:
         with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(str(policy_dir),)) as pool:
-            futures = {pool.submit(_run_domain, d, n, seed, d.name == SOURCE): k for k, (d, n) in enumerate(jobs)}
+            futures = {pool.submit(_run_domain, d, n, seed, not d.parameter): k for k, (d, n) in enumerate(jobs)}
             for future in as_completed(futures):
                 collect(futures[future], future.result())
     bar.close()
@@ -311,7 +343,10 @@ def evaluate(
 
     rng = np.random.default_rng(seed)
     source = table[table["domain"] == SOURCE]
+    config_path = policy_dir / "config.json"
+    experiment = json.loads(config_path.read_text())["experiment"]["name"] if config_path.is_file() else contract.task
     summary = {
+        "experiment": experiment,
         "policy": str(policy_dir),
         "task": contract.task,
         "robot": contract.robot,
@@ -341,8 +376,16 @@ def evaluate(
         for backend, profile in (("pybullet", None), ("proxy", PROFILES["nominal"])):
             summary["replay_rms"][backend] = replay_rms(task, robot, contract, start, actions, backend, profile)
 
+    # The interface is proved before a gap is reported: the parity table travels with the numbers.
+    parity = parity_json(robot, run_parity(robot))
+    summary["parity_passed"] = parity["passed"]
+
     with atomic_output(out_dir) as tmp:
         table.to_parquet(tmp / "episodes.parquet")
+        pd.concat(trajectories, ignore_index=True).to_parquet(tmp / "trajectories.parquet")
+        (tmp / "parity.json").write_text(json.dumps(parity, indent=2))
+        if robot.urdf.path is not None:
+            shutil.copyfile(robot.urdf.path, tmp / "robot.urdf")
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
         write_manifest(
             tmp,
@@ -354,5 +397,6 @@ def evaluate(
                 "sweep_episodes": sweep_episodes,
             },
             inputs={"policy": str(policy_dir)},
+            timings={"wall_time_s": round(time.perf_counter() - started, 2)},
         )
     return summary

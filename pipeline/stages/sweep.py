@@ -80,7 +80,8 @@ def run_cell(config: Config, cell: Cell, cell_dir: Path) -> dict:
                 tmp / "eval",
                 targets=targets,
                 episodes=config.sweep.episodes,
-                sweeps=False,
+                sweeps=config.sweep.robustness_episodes > 0,
+                sweep_episodes=max(1, config.sweep.robustness_episodes),
                 progress=False,
                 workers=1,
             )
@@ -140,6 +141,8 @@ def analyse(table: pd.DataFrame, cells: list[Cell], seed: int = 0) -> dict:
     """Per level and target: the gap with a CI across seeds and episodes; per target: how well
     source scores rank the sweep's policies as the target does."""
     rng = np.random.default_rng(seed)
+    if "parameter" in table:  # robustness-sweep points have their own curves, not gaps
+        table = table[table["parameter"] == ""]
     targets = [d for d in table["domain"].unique() if d != "mujoco"]
     per_level = {}
     for level in dict.fromkeys(str(c.level) for c in cells):

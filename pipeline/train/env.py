@@ -34,6 +34,8 @@ class StepResult:
     """(N,) reached the episode length (bootstrapped)."""
     episodes: dict[str, np.ndarray]
     """Statistics of the episodes that ended this step: return, length, success, diverged."""
+    joint_pos: np.ndarray
+    """(N, J) canonical joint positions this step reached, before finished envs were reset."""
 
 
 class TaskEnv:
@@ -184,6 +186,7 @@ class TaskEnv:
             success = time_out & (self.success_run >= self.task.success_window_steps)
         done = failed | time_out
         ids = np.flatnonzero(done)
+        reached = self.state.joint_pos.copy()
         episodes = {
             "env": ids,
             "return": self.episode_return[ids].copy(),
@@ -193,4 +196,4 @@ class TaskEnv:
         }
         self.reset(ids)
         obs, privileged = self.observe()
-        return StepResult(obs, privileged, reward, failed, time_out, episodes)
+        return StepResult(obs, privileged, reward, failed, time_out, episodes, reached)

@@ -1,0 +1,1 @@
+"""Reports: read evaluate and sweep outputs (files only), render HTML, record, and gate regressions."""

@@ -1,0 +1,180 @@
+"""The numbers a report shows, as plain rows: headline, gap matrix, parity, episodes, provenance."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from reports.gate import GateResult
+from reports.inputs import Evaluation, ReportInput
+
+SOURCE = "mujoco"
+TRANSFERS_BELOW = 0.05
+"""Verdict 'transfers': the whole 95 % CI of the gap lies below this (normalised score)."""
+FAILS_FROM = 0.25
+"""Verdict 'fails to transfer': the gap is at least this."""
+VERDICT_RULE = (
+    f"transfers: the whole 95 % CI of the gap is below {TRANSFERS_BELOW}; "
+    f"fails to transfer: the gap is at least {FAILS_FROM}; degrades: anything between "
+    "(gaps in normalised score: 0 = the zero-action policy, 1 = the per-step maximum)"
+)
+EPISODE_COLUMNS = (
+    "policy",
+    "level",
+    "seed",
+    "domain",
+    "episode",
+    "normalised_score",
+    "success",
+    "return",
+    "length",
+    "termination",
+    "torque_saturation",
+    "action_smoothness",
+)
+
+
+def verdict(gap: dict) -> str:
+    if not math.isfinite(gap["value"]):
+        return "unknown"
+    if gap["ci_high"] < TRANSFERS_BELOW:
+        return "transfers"
+    if gap["value"] >= FAILS_FROM:
+        return "fails to transfer"
+    return "degrades"
+
+
+@dataclass(frozen=True)
+class HeadlineRow:
+    scope: str
+    """The policy (evaluate) or the DR level (sweep)."""
+    target: str
+    gap: dict
+    target_success: dict
+    verdict: str
+    baseline: str
+    """'pass', 'fail' or '' when there is no baseline for this target."""
+    baseline_note: str = ""
+
+
+def headline(inputs: list[ReportInput], gates: dict[str, GateResult]) -> list[HeadlineRow]:
+    """Per target, per evaluated policy (or per DR level of a sweep): the gap with its CI, a verdict,
+    and the check against the committed baseline where ``gates`` has one for that experiment."""
+    rows = []
+    for report_input in inputs:
+        if report_input.kind == "evaluate":
+            gate = gates.get(report_input.name)
+            gate_rows = {row.target: row for row in gate.rows} if gate else {}
+            for target, t in report_input.summary["targets"].items():
+                g = gate_rows.get(target)
+                rows.append(
+                    HeadlineRow(
+                        report_input.name,
+                        target,
+                        t["gap"],
+                        t["success"],
+                        verdict(t["gap"]),
+                        "" if g is None else ("fail" if g.regressed else "pass"),
+                        ""
+                        if g is None
+                        else (g.reason or f"increase {g.increase:+.3f}, lower bound {g.lower_bound:+.3f}"),
+                    )
+                )
+        else:
+            for level, targets in report_input.summary["levels"].items():
+                for target, t in targets.items():
+                    scope = f"DR level {level}"
+                    rows.append(HeadlineRow(scope, target, t["gap"], t["target_success"], verdict(t["gap"]), ""))
+    return rows
+
+
+def gap_matrix(inputs: list[ReportInput]) -> tuple[list[str], list[str], np.ndarray]:
+    """(rows, domains, gaps): DR levels of a sweep (gaps over its seeds) and evaluated policies, x domains."""
+    gaps: dict[str, dict[str, float]] = {}
+    for report_input in inputs:
+        if report_input.kind == "sweep":
+            for level, targets in report_input.summary["levels"].items():
+                gaps[f"DR level {level}"] = {d: t["gap"]["value"] for d, t in targets.items()}
+        else:
+            gaps[report_input.name] = {d: t["gap"]["value"] for d, t in report_input.summary["targets"].items()}
+    rows = list(gaps)
+    domains = sorted({d for row in gaps.values() for d in row}, key=_domain_order)
+    values = np.array([[gaps[r].get(d, np.nan) for d in domains] for r in rows], dtype=float)
+    return rows, domains, values
+
+
+def _domain_order(name: str) -> tuple[int, str]:
+    order = ("mujoco-dr", "pybullet", "proxy-nominal", "proxy-mild", "proxy-moderate", "proxy-severe")
+    return (order.index(name), name) if name in order else (len(order), name)
+
+
+def parity_rows(evaluations: list[Evaluation]) -> tuple[dict | None, str]:
+    """The parity table of the robot (the same for every policy of an experiment) and where it came from."""
+    for evaluation in evaluations:
+        if evaluation.parity is not None:
+            return evaluation.parity, str(evaluation.eval_dir / "parity.json")
+    return None, ""
+
+
+def episode_records(evaluations: list[Evaluation]) -> list[dict]:
+    """Episodes of every policy in every target domain (robustness-sweep points are in their curves)."""
+    records = []
+    for evaluation in evaluations:
+        table = evaluation.episodes
+        if "parameter" in table:
+            table = table[table["parameter"] == ""]
+        for row in table.to_dict("records"):
+            records.append(
+                {
+                    "policy": evaluation.label,
+                    "level": evaluation.level,
+                    "seed": evaluation.seed,
+                    "domain": row["domain"],
+                    "episode": int(row["episode"]),
+                    "normalised_score": round(float(row["normalised_score"]), 4),
+                    "success": bool(row["success"]),
+                    "return": round(float(row["return"]), 3),
+                    "length": int(row["length"]),
+                    "termination": row["termination"],
+                    "torque_saturation": round(float(row["torque_saturation"]), 4),
+                    "action_smoothness": round(float(row["action_smoothness"]), 4),
+                }
+            )
+    return records
+
+
+def provenance(evaluations: list[Evaluation]) -> list[dict]:
+    """Per policy: the commit, package versions, seeds, command lines, config and timings."""
+    out = []
+    for e in evaluations:
+        train_manifest = e.train_manifest or {}
+        train_summary = e.train_summary or {}
+        out.append(
+            {
+                "policy": e.label,
+                "eval_dir": str(e.eval_dir),
+                "policy_dir": str(e.policy_dir) if e.policy_dir else "not found",
+                "git_commit": e.manifest.get("git_commit", "unknown"),
+                "train_git_commit": train_manifest.get("git_commit", "unknown"),
+                "packages": e.manifest.get("packages", {}),
+                "seeds": {
+                    "train": train_manifest.get("seeds", {}),
+                    "evaluate": e.manifest.get("seeds", {}),
+                },
+                "command_lines": {
+                    "train": " ".join(train_manifest.get("command_line", [])),
+                    "evaluate": " ".join(e.manifest.get("command_line", [])),
+                },
+                "timings": {
+                    "train_wall_time_s": train_summary.get("train_wall_time_s"),
+                    "evaluate_wall_time_s": e.manifest.get("timings", {}).get("wall_time_s"),
+                    "train_created_utc": train_manifest.get("created_utc"),
+                    "evaluate_created_utc": e.manifest.get("created_utc"),
+                },
+                "train_config": train_manifest.get("config", {}),
+                "evaluate_config": e.manifest.get("config", {}),
+            }
+        )
+    return out

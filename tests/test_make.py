@@ -1,0 +1,39 @@
+"""The Makefile: every target documented, and the stages chained over files in pipeline order."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def make(*args: str) -> str:
+    return subprocess.run(["make", "-C", str(ROOT), *args], capture_output=True, text=True, check=True).stdout
+
+
+def test_help_lists_every_phony_target_with_one_line():
+    phony = re.search(r"^\.PHONY: (.*)$", (ROOT / "Makefile").read_text(), re.M).group(1).split()
+    lines = make("--no-print-directory", "help").splitlines()
+    listed = [line.split()[1] for line in lines]
+    assert sorted(listed) == sorted(phony)
+    assert all(len(line.split(None, 2)) == 3 for line in lines)  # "make <target> <description>"
+
+
+def test_pipeline_runs_train_sweep_evaluate_report_over_files(tmp_path):
+    """A dry run from nothing (-B: as on a fresh clone) shows every stage once, in dependency order."""
+    commands = make("--no-print-directory", "-n", "-B", "pipeline", f"RUNS={tmp_path}").splitlines()
+    stages = [m.group(1) for c in commands if (m := re.search(r"-m pipeline (\w+)", c))]
+    order = [s for s in stages if s != "parity"]
+    assert order == ["train", "evaluate", "sweep", "report"], stages
+    assert stages.count("parity") == 3
+    assert any(f"--out {tmp_path}/cartpole/report" in c for c in commands)
+
+
+def test_regress_trains_and_evaluates_every_robot_then_gates(tmp_path):
+    commands = make("--no-print-directory", "-n", "-B", "regress", f"RUNS={tmp_path}").splitlines()
+    for robot in ("cartpole", "acrobot", "panda"):
+        assert any(f"configs/regress/{robot}.toml" in c and " train " in c for c in commands)
+        assert any(f"--out {tmp_path}/regress/{robot}/eval" in c for c in commands)
+    assert "-m pipeline regress" in commands[-1] and f"{tmp_path}/regress/summary.md" in commands[-1]
