@@ -84,6 +84,7 @@ pipeline: parity report ## run the default experiment end to end: parity, train,
 	@echo "Recording: $(RUN)/report/recording.rrd (make view)"
 
 view: $(RUN)/report/index.html ## open EXP's recording in the Rerun viewer (the bundled web viewer without a display)
+	@$(if $(DISPLAY),,echo "no display: serving Rerun's web viewer at http://localhost:9090 (forward ports 9090 and 9876 from a remote machine; Ctrl-C stops it)")
 	$(VENV)/bin/rerun $(if $(DISPLAY),,--web-viewer) $(RUN)/report/recording.rrd
 
 # The CI regression gate: a small deterministic config per shipped robot (pipeline/configs/regress/),

@@ -226,3 +226,21 @@ def test_report_renders_in_headless_chromium(sweep_dir, tmp_path):
     assert cells == expected
     assert filtered and set(filtered) == {"pybullet"}
     assert SCREENSHOT.stat().st_size > 10_000
+
+
+def test_headline_passes_or_fails_against_a_committed_baseline(evaluated, tmp_path):
+    from reports.gate import make_baseline
+
+    eval_dir, summary = evaluated
+    baselines = tmp_path / "baselines"
+    baselines.mkdir()
+    baseline = make_baseline(eval_dir)
+    (baselines / f"{summary['experiment']}.json").write_text(json.dumps(baseline))
+    html = report([eval_dir], tmp_path / "same", baselines_dir=baselines, recording=False).read_text()
+    assert html.count('<span class="pass"') == len(summary["targets"]) and '<span class="fail"' not in html
+    baseline["targets"]["pybullet"]["scores"] = [s + 0.2 for s in baseline["source"]["scores"]]  # stricter
+    (baselines / f"{summary['experiment']}.json").write_text(json.dumps(baseline))
+    html = report([eval_dir], tmp_path / "strict", baselines_dir=baselines, recording=False).read_text()
+    assert html.count('<span class="fail"') == 1 and 'data-target="pybullet"' in html
+    headline = json.loads((tmp_path / "strict" / "report.json").read_text())["headline"]
+    assert [r["target"] for r in headline if r["baseline"] == "fail"] == ["pybullet"]
