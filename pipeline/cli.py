@@ -145,13 +145,13 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def cmd_regress(args: argparse.Namespace) -> int:
     from reports.gate import compare, format_markdown, load_baseline
+    from reports.inputs import read_json
 
     results = []
     for eval_dir in args.eval:
-        summary = json.loads((eval_dir / "summary.json").read_text()) if (eval_dir / "summary.json").is_file() else {}
-        name = summary.get("experiment")
+        name = read_json(eval_dir / "summary.json").get("experiment")
         if not name:
-            raise GateError(f"{eval_dir}: not an evaluate output (no summary.json with an experiment name)")
+            raise GateError(f"{eval_dir}/summary.json: no experiment name (evaluated before the gate existed?)")
         results.append(compare(load_baseline(args.baselines / f"{name}.json"), eval_dir, delta=args.delta))
     text = format_markdown(results)
     print(text)

@@ -18,7 +18,6 @@ Reads files only (numpy, pandas, json).
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -26,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from reports.inputs import read_json, read_parquet
 
 DELTA = 0.05
 """Default margin on the gap increase, in normalised score (0 = zero-action policy, 1 = maximum)."""
@@ -74,16 +75,10 @@ class GateResult:
 
 def _read_eval(eval_dir: Path) -> tuple[dict, pd.DataFrame]:
     eval_dir = Path(eval_dir)
-    try:
-        summary = json.loads((eval_dir / "summary.json").read_text())
-        episodes = pd.read_parquet(eval_dir / "episodes.parquet")
-    except FileNotFoundError as exc:
-        raise GateError(f"{eval_dir}: not an evaluate output ({Path(exc.filename).name} missing)") from None
-    except (json.JSONDecodeError, OSError, ValueError) as exc:
-        raise GateError(f"{eval_dir}: unreadable evaluate output ({exc})") from None
+    summary = read_json(eval_dir / "summary.json")
     if "targets" not in summary:
         raise GateError(f"{eval_dir}/summary.json: not an evaluate summary (no 'targets')")
-    return summary, episodes
+    return summary, read_parquet(eval_dir / "episodes.parquet")
 
 
 def _scores(episodes: pd.DataFrame, domain: str) -> np.ndarray:
@@ -124,12 +119,9 @@ def make_baseline(eval_dir: Path) -> dict:
 
 def load_baseline(path: Path) -> dict:
     path = Path(path)
-    try:
-        baseline = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise GateError(f"{path}: no baseline; create it with `make baseline`") from None
-    except json.JSONDecodeError as exc:
-        raise GateError(f"{path}: not valid JSON ({exc})") from None
+    if not path.is_file():
+        raise GateError(f"{path}: no baseline; create it with `make baseline`")
+    baseline = read_json(path)
     for key in ("experiment", "source", "targets"):
         if key not in baseline:
             raise GateError(f"{path}: not a baseline (no '{key}')")

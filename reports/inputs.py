@@ -51,7 +51,7 @@ class ReportInput:
     failed_cells: list[dict] = field(default_factory=list)
 
 
-def _json(path: Path, required: bool = True) -> dict | None:
+def read_json(path: Path, required: bool = True) -> dict | None:
     try:
         return json.loads(path.read_text())
     except FileNotFoundError:
@@ -62,7 +62,7 @@ def _json(path: Path, required: bool = True) -> dict | None:
         raise ReportError(f"{path}: not valid JSON ({exc})") from None
 
 
-def _parquet(path: Path, required: bool = True) -> pd.DataFrame | None:
+def read_parquet(path: Path, required: bool = True) -> pd.DataFrame | None:
     if not path.is_file():
         if required:
             raise ReportError(f"{path}: missing")
@@ -84,7 +84,7 @@ def _policy_dir(eval_dir: Path, summary: dict) -> Path | None:
 
 def load_evaluation(eval_dir: Path, label: str | None = None, level: str = "", seed: int | None = None) -> Evaluation:
     eval_dir = Path(eval_dir)
-    summary = _json(eval_dir / "summary.json")
+    summary = read_json(eval_dir / "summary.json")
     if "targets" not in summary or "source" not in summary:
         raise ReportError(f"{eval_dir}/summary.json: not an evaluate summary (no 'source' or 'targets')")
     policy_dir = _policy_dir(eval_dir, summary)
@@ -94,14 +94,14 @@ def load_evaluation(eval_dir: Path, label: str | None = None, level: str = "", s
         seed=seed,
         eval_dir=eval_dir,
         summary=summary,
-        episodes=_parquet(eval_dir / "episodes.parquet"),
-        manifest=_json(eval_dir / "manifest.json", required=False) or {},
+        episodes=read_parquet(eval_dir / "episodes.parquet"),
+        manifest=read_json(eval_dir / "manifest.json", required=False) or {},
         policy_dir=policy_dir,
-        train_summary=_json(policy_dir / "summary.json", required=False) if policy_dir else None,
-        train_manifest=_json(policy_dir / "manifest.json", required=False) if policy_dir else None,
-        train_log=_parquet(policy_dir / "train_log.parquet", required=False) if policy_dir else None,
-        parity=_json(eval_dir / "parity.json", required=False),
-        trajectories=_parquet(eval_dir / "trajectories.parquet", required=False),
+        train_summary=read_json(policy_dir / "summary.json", required=False) if policy_dir else None,
+        train_manifest=read_json(policy_dir / "manifest.json", required=False) if policy_dir else None,
+        train_log=read_parquet(policy_dir / "train_log.parquet", required=False) if policy_dir else None,
+        parity=read_json(eval_dir / "parity.json", required=False),
+        trajectories=read_parquet(eval_dir / "trajectories.parquet", required=False),
     )
 
 
@@ -110,7 +110,7 @@ def load_input(path: Path) -> ReportInput:
     path = Path(path)
     if not path.is_dir():
         raise ReportError(f"{path}: no such folder (expected an evaluate or a sweep output)")
-    summary = _json(path / "summary.json")
+    summary = read_json(path / "summary.json")
     if "cells" in summary:
         evaluations, failed = [], []
         for cell in summary["cells"]:
