@@ -48,6 +48,15 @@ def atomic_output(out_dir: Path, replace: bool = False):
         tmp.rename(out_dir)
 
 
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write a file through a temporary sibling renamed at the end: readers never see half of it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
 def git_commit() -> str:
     try:
         root = Path(__file__).resolve().parent.parent

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from pipeline.artifacts import StageError
+from pipeline.artifacts import StageError, atomic_write_text
 from pipeline.config import ConfigError
 from pipeline.policy_io import ContractError
 from randomization import ParamError
@@ -52,10 +52,7 @@ def cmd_parity(args: argparse.Namespace) -> int:
     rows = run_parity(robot, samples=args.samples, seed=args.seed, duration_s=args.duration)
     print(format_table(robot, rows))
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_suffix(args.json.suffix + ".tmp")
-        tmp.write_text(json.dumps(parity_json(robot, rows), indent=2))
-        tmp.replace(args.json)
+        atomic_write_text(args.json, json.dumps(parity_json(robot, rows), indent=2))
     failed = [r for r in rows if not r.passed]
     if failed:
         print(f"parity FAILED: {len(failed)} of {len(rows)} checks above tolerance", file=sys.stderr)
@@ -156,8 +153,7 @@ def cmd_regress(args: argparse.Namespace) -> int:
     text = format_markdown(results)
     print(text)
     if args.summary is not None:
-        args.summary.parent.mkdir(parents=True, exist_ok=True)
-        args.summary.write_text(text + "\n")
+        atomic_write_text(args.summary, text + "\n")
     if not all(r.passed for r in results):
         failed = [r.experiment for r in results if not r.passed]
         print(f"regression gate FAILED: {', '.join(failed)}", file=sys.stderr)
@@ -168,13 +164,10 @@ def cmd_regress(args: argparse.Namespace) -> int:
 def cmd_baseline(args: argparse.Namespace) -> int:
     from reports.gate import make_baseline
 
-    args.baselines.mkdir(parents=True, exist_ok=True)
     for eval_dir in args.eval:
         baseline = make_baseline(eval_dir)
         path = args.baselines / f"{baseline['experiment']}.json"
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(baseline, indent=1) + "\n")
-        tmp.replace(path)
+        atomic_write_text(path, json.dumps(baseline, indent=1) + "\n")
         gaps = ", ".join(f"{t} {v['gap']['value']:+.3f}" for t, v in baseline["targets"].items())
         print(f"rewrote baseline {path}: source success {baseline['source']['success']:.0%}; {gaps}")
     return 0

@@ -10,7 +10,6 @@ import numpy as np
 from reports.gate import GateResult
 from reports.inputs import Evaluation, ReportInput
 
-SOURCE = "mujoco"
 TRANSFERS_BELOW = 0.05
 """Verdict 'transfers': the whole 95 % CI of the gap lies below this (normalised score)."""
 FAILS_FROM = 0.25

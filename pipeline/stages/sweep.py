@@ -28,7 +28,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from pipeline import metrics
-from pipeline.artifacts import StageError, atomic_output
+from pipeline.artifacts import StageError, atomic_output, atomic_write_text
 from pipeline.config import Config
 
 EXECUTORS = ("process", "ray")
@@ -211,7 +211,5 @@ def sweep(
     tmp = out / f".episodes.parquet.tmp-{os.getpid()}"
     table.to_parquet(tmp)
     tmp.replace(out / "episodes.parquet")
-    tmp = out / f".summary.json.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(summary, indent=2, default=str))
-    tmp.replace(out / "summary.json")
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=str))
     return summary
