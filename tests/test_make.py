@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import re
 import subprocess
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from tests.support import REPO as ROOT
+from tests.support import ROBOT_NAMES
 
 
 def make(*args: str) -> str:
@@ -33,7 +33,7 @@ def test_pipeline_runs_train_sweep_evaluate_report_over_files(tmp_path):
 
 def test_regress_trains_and_evaluates_every_robot_then_gates(tmp_path):
     commands = make("--no-print-directory", "-n", "-B", "regress", f"RUNS={tmp_path}").splitlines()
-    for robot in ("cartpole", "acrobot", "panda"):
+    for robot in ROBOT_NAMES:
         assert any(f"configs/regress/{robot}.toml" in c and " train " in c for c in commands)
         assert any(f"--out {tmp_path}/regress/{robot}/eval" in c for c in commands)
     assert "-m pipeline regress" in commands[-1] and f"{tmp_path}/regress/summary.md" in commands[-1]

@@ -19,6 +19,7 @@ from pipeline.stages.evaluate import evaluate
 from pipeline.stages.report import report
 from pipeline.stages.sweep import Cell, analyse
 from reports.render import environment, render
+from tests.support import REPO
 
 SECTIONS = ("headline", "gaps", "robustness", "training", "correlation", "parity", "trajectories", "provenance")
 HOSTILE = '<script>alert("x")</script> & <b>bold</b>'
@@ -127,9 +128,7 @@ def test_report_reads_files_only(evaluated, tmp_path):
         "loaded = [m for m in ('torch', 'rsl_rl', 'mujoco', 'pybullet', 'pinocchio', 'pipeline.sim') if m in sys.modules]; "
         "print(loaded); sys.exit(1 if loaded else 0)"
     )
-    result = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parent.parent
-    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
     assert result.returncode == 0, result.stdout + result.stderr
     assert (tmp_path / "r" / "index.html").is_file() and (tmp_path / "r" / "recording.rrd").is_file()
 
@@ -162,7 +161,7 @@ CHROMIUM_FLAGS = [
     "--disable-component-update",
     "--disable-sync",
 ]
-SCREENSHOT = Path(__file__).resolve().parent.parent / "runs" / "test-artifacts" / "report.png"
+SCREENSHOT = REPO / "runs" / "test-artifacts" / "report.png"
 
 
 def _browser():

@@ -14,7 +14,7 @@ from pipeline import metrics
 from pipeline.config import SweepConfig
 from pipeline.stages import sweep as sweep_stage
 from pipeline.stages.sweep import sweep
-from tests.test_train import tiny
+from tests.support import tiny
 
 
 def tiny_sweep(levels=("none", "low"), seeds=(1,)):

@@ -9,7 +9,6 @@ import io
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -27,18 +26,7 @@ from pipeline.train.rsl_rl_adapter import RslRlVecEnv, runner_config
 from randomization import ParamError
 from randomization.distributions import PRESETS, resolve
 from robots.kinematics import PointKinematics
-
-CONFIGS = Path(__file__).resolve().parent.parent / "pipeline" / "configs"
-
-
-def tiny(name: str = "cartpole", **train_overrides):
-    config = load_config(CONFIGS / f"{name}.toml")
-    return dataclasses.replace(
-        config,
-        env=dataclasses.replace(config.env, num_envs=32),
-        ppo=dataclasses.replace(config.ppo, num_steps_per_env=8),
-        train=dataclasses.replace(config.train, eval_episodes=8, eval_interval=0, **train_overrides),
-    )
+from tests.support import CONFIGS, ROBOT_NAMES, tiny
 
 
 def _runner(config):
@@ -53,7 +41,7 @@ def _runner(config):
     return venv, runner
 
 
-@pytest.mark.parametrize("name", ["cartpole", "acrobot", "panda"])
+@pytest.mark.parametrize("name", ROBOT_NAMES)
 def test_adapter_meets_the_rsl_rl_contract(name):
     config = tiny(name)
     venv, runner = _runner(config)
@@ -235,7 +223,7 @@ def test_acrobot_tip_height_matches_forward_kinematics():
 
 
 def test_every_task_has_a_config():
-    for name in ("cartpole", "acrobot", "panda"):
+    for name in ROBOT_NAMES:
         config = load_config(CONFIGS / f"{name}.toml")
         assert config.experiment.task in TASKS
 

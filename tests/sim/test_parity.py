@@ -14,7 +14,7 @@ import pytest
 import robots
 from pipeline.parity import format_table, run_parity
 from pipeline.sim import mujoco_backend
-from tests.conftest import ROBOT_NAMES
+from tests.support import ROBOT_NAMES
 
 
 def _failures(rows):

@@ -7,7 +7,7 @@ import pytest
 
 import robots
 from pipeline.sim import BACKENDS, JointState, make_simulator
-from tests.conftest import ROBOT_NAMES
+from tests.support import ROBOT_NAMES
 
 N = 3
 

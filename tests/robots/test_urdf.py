@@ -11,7 +11,7 @@ import pytest
 
 import robots
 from robots import RobotError
-from tests.conftest import rod, tree_urdf
+from tests.support import rod, tree_urdf
 
 GOOD_JOINT = '<joint name="j" type="revolute"><parent link="base"/><child link="l"/><axis xyz="0 1 0"/><limit lower="-1" upper="1" effort="5" velocity="5"/></joint>'
 

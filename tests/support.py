@@ -1,0 +1,56 @@
+"""Helpers shared by the tests (fixtures live in conftest.py): tiny robots built from inline URDF
+strings, the registered robot names, the repository's paths and a tiny training config."""
+
+from __future__ import annotations
+
+import dataclasses
+import textwrap
+from pathlib import Path
+
+import robots
+from pipeline.config import Config, load_config
+
+REPO = Path(__file__).resolve().parent.parent
+CONFIGS = REPO / "pipeline" / "configs"
+ROBOT_NAMES = robots.available()
+"""Every registered robot: registry-wide tests iterate this, never a hand-written list."""
+
+ROD = '<inertial><origin xyz="0 0 {z}"/><mass value="{m}"/><inertia ixx="{i}" iyy="{i}" izz="0.0004" ixy="0" ixz="0" iyz="0"/></inertial>'
+
+
+def rod(mass: float = 1.0, z: float = 0.25, i: float = 0.02) -> str:
+    return ROD.format(m=mass, z=z, i=i)
+
+
+def tree_urdf() -> str:
+    """A branched robot whose URDF joint order differs from both breadth- and depth-first order.
+
+    base -> a (hinge_a) -> a2 (hinge_a2), base -> b (slide_b) -> b2 (hinge_b2); the joints are
+    listed in the file as hinge_b2, hinge_a, slide_b, hinge_a2.
+    """
+    return textwrap.dedent(
+        f"""\
+        <robot name="tree">
+          <link name="base"/>
+          <link name="a">{rod(1.0)}</link>
+          <link name="a2">{rod(0.5, 0.2, 0.01)}</link>
+          <link name="b">{rod(2.0, 0.1, 0.03)}</link>
+          <link name="b2">{rod(0.3, 0.3, 0.005)}</link>
+          <joint name="hinge_b2" type="revolute"><parent link="b"/><child link="b2"/><origin xyz="0 0 0.2" rpy="0.3 0 0"/><axis xyz="1 0 0"/><limit lower="-2" upper="2" effort="10" velocity="10"/><dynamics damping="0.02"/></joint>
+          <joint name="hinge_a" type="continuous"><parent link="base"/><child link="a"/><origin xyz="0 0.3 0"/><axis xyz="0 1 0"/><dynamics damping="0.01"/></joint>
+          <joint name="slide_b" type="prismatic"><parent link="base"/><child link="b"/><origin xyz="0 -0.3 0" rpy="0 0.2 0"/><axis xyz="1 0 0"/><limit lower="-1" upper="1" effort="50" velocity="5"/></joint>
+          <joint name="hinge_a2" type="revolute"><parent link="a"/><child link="a2"/><origin xyz="0 0 0.5" rpy="0 0 0.4"/><axis xyz="0 1 1"/><limit lower="-2.5" upper="2.5" effort="10" velocity="10"/></joint>
+        </robot>
+        """
+    )
+
+
+def tiny(name: str = "cartpole", **train_overrides) -> Config:
+    """The shipped config of experiment ``name``, shrunk to seconds of training."""
+    config = load_config(CONFIGS / f"{name}.toml")
+    return dataclasses.replace(
+        config,
+        env=dataclasses.replace(config.env, num_envs=32),
+        ppo=dataclasses.replace(config.ppo, num_steps_per_env=8),
+        train=dataclasses.replace(config.train, eval_episodes=8, eval_interval=0, **train_overrides),
+    )
