@@ -52,10 +52,12 @@ EXP ?= cartpole
 EXECUTOR ?= process
 RUN := $(RUNS)/$(EXP)
 CONFIG := pipeline/configs/$(EXP).toml
-SIM_CODE := $(wildcard pipeline/sim/*.py pipeline/tasks/*.py robots/*.py robots/*/*.urdf robots/*/*.toml randomization/*.py pipeline/policy_io.py)
+# What each stage's outputs depend on (the files layer and the statistics are shared by all).
+FILES_CODE := $(wildcard pipeline/artifacts/*.py pipeline/metrics.py)
+SIM_CODE := $(FILES_CODE) $(wildcard pipeline/sim/*.py pipeline/tasks/*.py pipeline/env.py pipeline/rollout.py robots/*.py robots/*/*.urdf robots/*/*.toml randomization/*.py pipeline/policy_io.py)
 TRAIN_CODE := $(SIM_CODE) $(wildcard pipeline/train/*.py pipeline/stages/train.py pipeline/config.py)
-EVAL_CODE := $(SIM_CODE) $(wildcard pipeline/stages/evaluate.py pipeline/rollout.py pipeline/metrics.py pipeline/parity.py)
-REPORT_CODE := $(wildcard reports/*.py reports/templates/* pipeline/stages/report.py)
+EVAL_CODE := $(SIM_CODE) $(wildcard pipeline/stages/evaluate.py pipeline/parallel.py)
+REPORT_CODE := $(wildcard reports/*.py reports/templates/* pipeline/artifacts/*.py pipeline/gate.py)
 
 $(RUN)/policy/summary.json: $(STAMP) $(CONFIG) $(TRAIN_CODE)
 	rm -rf $(RUN)/policy

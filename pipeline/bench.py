@@ -22,11 +22,10 @@ import numpy as np
 
 import robots
 from pipeline.config import load_config
+from pipeline.env import TaskEnv
 from pipeline.sim import make_simulator
+from pipeline.sim.mjcf import build_model
 from pipeline.tasks import make_task
-from pipeline.train.env import TaskEnv
-from randomization.distributions import resolve
-from robots.mjcf import build_model
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 TARGETS = {"cartpole": (0.9, 60.0), "acrobot": (0.8, 300.0), "panda": (0.9, 300.0)}
@@ -53,7 +52,7 @@ def env_rate(config, seconds: float = 3.0) -> float:
     env = TaskEnv(
         make_task(config.experiment.task, robot),
         make_simulator("mujoco", robot, config.env.num_envs),
-        resolve(config.randomization.preset, config.randomization.ranges),
+        config.randomization,
         seed=0,
     )
     rng = np.random.default_rng(0)
@@ -133,7 +132,6 @@ def proxy_rate(robot, profile, num_envs: int = 20, control_steps: int = 200) -> 
     from pipeline.sim import JointState
 
     sim = make_simulator("proxy", robot, num_envs, profile)
-    sim.set_params(profile.randomization().sample_params(robot, num_envs, np.random.default_rng(0)))
     sim.reset(JointState(np.tile(robot.default_pose, (num_envs, 1)), np.zeros((num_envs, robot.n_joints))))
     idx = robot.actuated_index
     command = (

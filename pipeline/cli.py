@@ -7,16 +7,16 @@ import json
 import sys
 from pathlib import Path
 
-from pipeline.artifacts import StageError, atomic_write_text
+from pipeline.artifacts import BASELINES_DIR, ArtifactError, StageError, atomic_write_text
 from pipeline.config import ConfigError
+from pipeline.gate import DELTA, GateError
 from pipeline.policy_io import ContractError
 from randomization import ParamError
-from reports.gate import GateError
 from reports.inputs import ReportError
 from robots import RobotError
 
 # Errors a user can cause: one readable line and exit code 2, never a traceback.
-USER_ERRORS = (RobotError, ParamError, ConfigError, StageError, ContractError, ReportError, GateError)
+USER_ERRORS = (RobotError, ParamError, ConfigError, StageError, ContractError, ArtifactError, ReportError, GateError)
 
 
 def _add_robot_args(parser: argparse.ArgumentParser) -> None:
@@ -44,7 +44,7 @@ def cmd_robots(args: argparse.Namespace) -> int:
 
 def cmd_parity(args: argparse.Namespace) -> int:
     import robots
-    from pipeline.parity import format_table, parity_json, run_parity
+    from pipeline.sim.parity import format_table, parity_json, run_parity
 
     robot = robots.resolve(args.robot, args.urdf)
     for note in robot.urdf.notes:
@@ -130,7 +130,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from pipeline.stages.report import report
+    from reports.build import report
 
     index = report(args.inputs, args.out, baselines_dir=args.baselines, recording=not args.no_recording)
     print(f"report: {index}")
@@ -141,19 +141,11 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_regress(args: argparse.Namespace) -> int:
-    from reports.gate import compare, format_markdown, load_baseline
-    from reports.inputs import read_json
+    from pipeline.gate import format_markdown
+    from pipeline.stages.regress import regress
 
-    results = []
-    for eval_dir in args.eval:
-        name = read_json(eval_dir / "summary.json").get("experiment")
-        if not name:
-            raise GateError(f"{eval_dir}/summary.json: no experiment name (evaluated before the gate existed?)")
-        results.append(compare(load_baseline(args.baselines / f"{name}.json"), eval_dir, delta=args.delta))
-    text = format_markdown(results)
-    print(text)
-    if args.summary is not None:
-        atomic_write_text(args.summary, text + "\n")
+    results = regress(args.eval, args.baselines, delta=args.delta, summary_path=args.summary)
+    print(format_markdown(results))
     if not all(r.passed for r in results):
         failed = [r.experiment for r in results if not r.passed]
         print(f"regression gate FAILED: {', '.join(failed)}", file=sys.stderr)
@@ -162,28 +154,21 @@ def cmd_regress(args: argparse.Namespace) -> int:
 
 
 def cmd_baseline(args: argparse.Namespace) -> int:
-    from reports.gate import make_baseline
+    from pipeline.stages.regress import baseline
 
-    for eval_dir in args.eval:
-        baseline = make_baseline(eval_dir)
-        path = args.baselines / f"{baseline['experiment']}.json"
-        atomic_write_text(path, json.dumps(baseline, indent=1) + "\n")
-        gaps = ", ".join(f"{t} {v['gap']['value']:+.3f}" for t, v in baseline["targets"].items())
-        print(f"rewrote baseline {path}: source success {baseline['source']['success']:.0%}; {gaps}")
+    for path, record in baseline(args.eval, args.baselines):
+        gaps = ", ".join(f"{t} {v.gap.value:+.3f}" for t, v in record.targets.items())
+        print(f"rewrote baseline {path}: source success {record.source.success:.0%}; {gaps}")
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m pipeline",
-        description="Sim-to-real transfer evaluation: train in MuJoCo, measure what survives in PyBullet and a Pinocchio reality proxy.",
-    )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
+def _add_robots_parser(sub) -> None:
     p = sub.add_parser("robots", help="list the registered robots (name, joints, actuated joints)")
     p.add_argument("--urdf", metavar="PATH", type=Path, help="describe your own URDF instead")
     p.set_defaults(func=cmd_robots)
 
+
+def _add_parity_parser(sub) -> None:
     p = sub.add_parser(
         "parity",
         help="check that MuJoCo, PyBullet and Pinocchio agree (accelerations, 1 s rollouts), nominal and perturbed",
@@ -197,6 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path, metavar="PATH", help="also write the table as JSON")
     p.set_defaults(func=cmd_parity)
 
+
+def _add_train_parser(sub) -> None:
     p = sub.add_parser("train", help="train a policy with rsl-rl PPO in domain-randomised, batched MuJoCo")
     p.add_argument(
         "--config", required=True, type=Path, metavar="FILE", help="experiment config (pipeline/configs/*.toml)"
@@ -210,6 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt and replace DIR when done")
     p.set_defaults(func=cmd_train)
 
+
+def _add_evaluate_parser(sub) -> None:
     p = sub.add_parser(
         "evaluate", help="evaluate a policy in MuJoCo, PyBullet and the reality proxy, with paired episodes"
     )
@@ -226,6 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="worker processes (default: one per core); results do not depend on it")
     p.set_defaults(func=cmd_evaluate)
 
+
+def _add_sweep_parser(sub) -> None:
     p = sub.add_parser("sweep", help="train and evaluate a grid of DR levels x seeds; gaps per level, SRCC and MMRV")
     p.add_argument(
         "--config", required=True, type=Path, metavar="FILE", help="experiment config with a [sweep] section"
@@ -240,8 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="process-pool workers (default: one per core)")
     p.set_defaults(func=cmd_sweep)
 
-    from reports.gate import BASELINES_DIR, DELTA
 
+def _add_report_parser(sub) -> None:
     p = sub.add_parser("report", help="build a self-contained HTML report (and a Rerun recording) from outputs")
     p.add_argument(
         "--in",
@@ -263,6 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-recording", action="store_true", help="skip the Rerun recording")
     p.set_defaults(func=cmd_report)
 
+
+def _add_regress_parser(sub) -> None:
     p = sub.add_parser("regress", help="the CI gate: fail when a transfer gap grew against its committed baseline")
     p.add_argument("--eval", required=True, nargs="+", type=Path, metavar="DIR", help="evaluate output folder(s)")
     p.add_argument("--baselines", type=Path, default=BASELINES_DIR, metavar="DIR", help="default: reports/baselines")
@@ -275,10 +268,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--summary", type=Path, metavar="FILE", help="also write the markdown summary here")
     p.set_defaults(func=cmd_regress)
 
+
+def _add_baseline_parser(sub) -> None:
     p = sub.add_parser("baseline", help="rewrite the committed baselines from evaluate outputs")
     p.add_argument("--eval", required=True, nargs="+", type=Path, metavar="DIR", help="evaluate output folder(s)")
     p.add_argument("--baselines", type=Path, default=BASELINES_DIR, metavar="DIR", help="default: reports/baselines")
     p.set_defaults(func=cmd_baseline)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m pipeline",
+        description="Sim-to-real transfer evaluation: train in MuJoCo, measure what survives in PyBullet and a Pinocchio reality proxy.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_robots_parser(sub)
+    _add_parity_parser(sub)
+    _add_train_parser(sub)
+    _add_evaluate_parser(sub)
+    _add_sweep_parser(sub)
+    _add_report_parser(sub)
+    _add_regress_parser(sub)
+    _add_baseline_parser(sub)
     return parser
 
 

@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from randomization.distributions import DomainRandomization, resolve
+from robots.tomlfile import read_toml
 
 
 class ConfigError(ValueError):
@@ -29,14 +31,6 @@ class ExperimentConfig:
     """Registered robot name."""
     seed: int = 1
     """Seed for environment randomness and network initialisation."""
-
-
-@dataclass(frozen=True)
-class RandomizationConfig:
-    preset: str = "none"
-    """Domain randomisation preset: none, low, medium or high."""
-    ranges: dict = field(default_factory=dict)
-    """Per-field overrides of the preset: name = [low, high] (see randomization.distributions)."""
 
 
 @dataclass(frozen=True)
@@ -105,7 +99,10 @@ class SweepConfig:
 @dataclass(frozen=True)
 class Config:
     experiment: ExperimentConfig
-    randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
+    randomization: DomainRandomization = field(default_factory=DomainRandomization)
+    """Domain randomisation, resolved once at load from the TOML table ``[randomization]``:
+    ``preset`` (none, low, medium or high) and ``ranges`` (``field = [low, high]`` overriding the
+    preset's; see randomization.distributions). Variants (sweep cells) replace this object."""
     env: EnvConfig = field(default_factory=EnvConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -113,7 +110,10 @@ class Config:
     sweep: SweepConfig = field(default_factory=SweepConfig)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """The resolved config as data; ``randomization`` is ``{field: [low, high]}`` for every field."""
+        data = dataclasses.asdict(self)
+        data["randomization"] = self.randomization.to_dict()
+        return data
 
 
 def _check_type(value, annotation, key: str):
@@ -152,7 +152,9 @@ def from_dict(cls, data: dict, prefix: str = ""):
                 raise ConfigError(f"{key}: missing")
             continue
         annotation = hints[name]
-        if dataclasses.is_dataclass(annotation):
+        if annotation is DomainRandomization:
+            kwargs[name] = _randomization(data[name], key)
+        elif dataclasses.is_dataclass(annotation):
             kwargs[name] = from_dict(annotation, data[name], f"{key}.")
         elif isinstance(annotation, types.UnionType):
             kwargs[name] = data[name]
@@ -161,18 +163,34 @@ def from_dict(cls, data: dict, prefix: str = ""):
     return cls(**kwargs)
 
 
-def validate(config: Config) -> Config:
+RANDOMIZATION_KEYS = ("preset", "ranges")
+
+
+def _randomization(table: object, key: str) -> DomainRandomization:
+    """The ``[randomization]`` table (preset + range overrides), resolved; ParamError names a bad range."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{key}: expected a table")
+    for k in table:
+        if k not in RANDOMIZATION_KEYS:
+            raise ConfigError(f"{key}.{k}: unknown key (known: {', '.join(RANDOMIZATION_KEYS)})")
+    preset = _check_type(table.get("preset", "none"), str, f"{key}.preset")
+    ranges = _check_type(table.get("ranges", {}), dict, f"{key}.ranges")
+    return resolve(preset, ranges)
+
+
+def _validate_experiment(e: ExperimentConfig) -> None:
     import robots
     from pipeline.tasks import TASKS
-    from randomization.distributions import resolve
 
-    e = config.experiment
     if e.task not in TASKS:
         raise ConfigError(f"experiment.task: unknown task {e.task!r} (choose from {', '.join(TASKS)})")
     if e.robot not in robots.available():
         raise ConfigError(f"experiment.robot: unknown robot {e.robot!r} (choose from {', '.join(robots.available())})")
     if TASKS[e.task].robot_name != e.robot:
         raise ConfigError(f"experiment.robot: task {e.task!r} is written for robot {TASKS[e.task].robot_name!r}")
+
+
+def _validate_numbers(config: Config) -> None:
     positive = {
         "env.num_envs": config.env.num_envs,
         "train.iterations": config.train.iterations,
@@ -206,8 +224,9 @@ def validate(config: Config) -> Config:
     }.items():
         if not dims or not all(isinstance(d, int) and not isinstance(d, bool) and d > 0 for d in dims):
             raise ConfigError(f"{key}: expected a list of positive integers, got {dims!r}")
-    base = resolve(config.randomization.preset, config.randomization.ranges)  # raises ParamError naming the key
-    sweep = config.sweep
+
+
+def _validate_sweep(sweep: SweepConfig, base: DomainRandomization) -> None:
     if not sweep.levels or not sweep.seeds:
         raise ConfigError("sweep.levels and sweep.seeds must not be empty")
     for level in sweep.levels:
@@ -223,17 +242,19 @@ def validate(config: Config) -> Config:
         raise ConfigError(f"sweep.seeds: expected integers, got {sweep.seeds!r}")
     if sweep.iterations < 0 or sweep.episodes < 1 or sweep.robustness_episodes < 0:
         raise ConfigError("sweep.iterations and sweep.robustness_episodes must be >= 0 and sweep.episodes >= 1")
+
+
+def validate(config: Config) -> Config:
+    """Check what the types cannot say (known task and robot, ranges, sweep levels); returns config."""
+    _validate_experiment(config.experiment)
+    _validate_numbers(config)
+    _validate_sweep(config.sweep, config.randomization)
     return config
 
 
 def load_config(path: str | Path) -> Config:
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such config file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    data = read_toml(path, ConfigError, missing="no such config file")
     try:
         return validate(from_dict(Config, data))
     except ConfigError as exc:

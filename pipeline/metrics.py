@@ -26,9 +26,14 @@ def normalised_score(returns: np.ndarray, zero_returns: np.ndarray, max_return: 
 
 @dataclass(frozen=True)
 class Estimate:
+    """A statistic with its confidence interval; ``as_dict()`` is its JSON form in every output."""
+
     value: float
+    """The statistic on the observed episodes."""
     low: float
+    """Lower bound of its confidence interval (``ci_low`` in JSON)."""
     high: float
+    """Upper bound of its confidence interval (``ci_high`` in JSON)."""
 
     def as_dict(self) -> dict:
         return {"value": self.value, "ci_low": self.low, "ci_high": self.high}
@@ -37,6 +42,14 @@ class Estimate:
 def _percentile_ci(samples: np.ndarray, confidence: float) -> tuple[float, float]:
     alpha = (1.0 - confidence) / 2.0
     return float(np.quantile(samples, alpha)), float(np.quantile(samples, 1.0 - alpha))
+
+
+def resample_indices(rng: np.random.Generator, n: int, samples: int = BOOTSTRAP_SAMPLES) -> np.ndarray:
+    """The bootstrap's draws: ``samples`` resamples of n paired items with replacement, one row each.
+
+    Every bootstrap over episode pairs draws through here, so that one generator state gives the
+    same resamples whichever statistic is computed on them."""
+    return rng.integers(0, n, size=(samples, n))
 
 
 def paired_bootstrap(
@@ -52,7 +65,7 @@ def paired_bootstrap(
     if source.shape != target.shape or source.size == 0:
         raise ValueError("paired samples need the same, non-zero number of episodes")
     value = float(statistic(source, target))
-    idx = rng.integers(0, source.size, size=(samples, source.size))
+    idx = resample_indices(rng, source.size, samples)
     boot = np.array([statistic(source[i], target[i]) for i in idx])
     low, high = _percentile_ci(boot[np.isfinite(boot)], confidence) if np.isfinite(boot).any() else (math.nan, math.nan)
     return Estimate(value, low, high)
@@ -76,6 +89,19 @@ def transfer_ratio(source: np.ndarray, target: np.ndarray, rng: np.random.Genera
         return np.mean(t) / m if m != 0 else math.nan
 
     return paired_bootstrap(source, target, ratio, rng)
+
+
+def one_sided_lower_bound(
+    differences: np.ndarray,
+    rng: np.random.Generator,
+    samples: int = BOOTSTRAP_SAMPLES,
+    confidence: float = CONFIDENCE,
+) -> float:
+    """Percentile-bootstrap lower bound of the mean of paired differences, one-sided: the mean is
+    above it with probability ``confidence``. (The regression gate uses 4000 samples.)"""
+    differences = np.asarray(differences, float)
+    idx = resample_indices(rng, differences.size, samples)
+    return float(np.quantile(differences[idx].mean(axis=1), 1.0 - confidence))
 
 
 def wilson_interval(successes: int, n: int, confidence: float = CONFIDENCE) -> Estimate:

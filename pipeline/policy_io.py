@@ -9,6 +9,7 @@ position targets (PD robots), per actuated joint in contract order.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -139,3 +140,44 @@ class PolicyContract:
             return cls.from_json(path.read_text(), str(path))
         except FileNotFoundError:
             raise ContractError(f"{path}: no such policy contract") from None
+
+
+Policy = Callable[[np.ndarray], np.ndarray]
+"""(N, obs_dim) observations -> (N, A) actions, float64."""
+
+
+def load_torchscript(path: Path, obs_dim: int | None = None, num_actions: int | None = None) -> Policy:
+    """The TorchScript policy at ``path`` (normaliser inside) as a numpy function, on the CPU.
+
+    With ``obs_dim`` and ``num_actions`` (from the contract) the policy is probed once with a zero
+    observation, so a policy that does not fit its contract is refused here by name, not deep
+    inside an episode. A missing, truncated or foreign file is a ContractError naming the file.
+    """
+    import torch  # here, not at module level: tasks and reports import the contract without torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise ContractError(f"{path}: no such policy file")
+    try:
+        model = torch.jit.load(str(path), map_location="cpu")
+    except (RuntimeError, ValueError, OSError) as exc:
+        raise ContractError(
+            f"{path}: cannot load the TorchScript policy (truncated or not a policy: {str(exc).splitlines()[0][:120]})"
+        ) from None
+    model.eval()
+    if obs_dim is not None:
+        try:
+            with torch.inference_mode():
+                out = model(torch.zeros(1, obs_dim))
+        except RuntimeError as exc:
+            raise ContractError(
+                f"{path}: the policy does not take {obs_dim} observations ({str(exc).splitlines()[0][:120]})"
+            ) from None
+        if num_actions is not None and tuple(out.shape) != (1, num_actions):
+            raise ContractError(f"{path}: the policy gives {tuple(out.shape)[1:]} actions, the contract {num_actions}")
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return model(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
+
+    return act

@@ -3,19 +3,18 @@ environments never contribute more episodes), paired across domains by seed."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 
+from pipeline.env import NO_LOOP_TERMS, TaskEnv
+from pipeline.policy_io import Policy
 from pipeline.sim import Simulator
 from pipeline.tasks import Task
-from pipeline.train.env import TaskEnv
 from randomization import DomainRandomization
-
-Policy = Callable[[np.ndarray], np.ndarray]
-"""(N, obs_dim) observations -> (N, A) actions."""
+from randomization.profiles import LoopTerms
 
 TERMINATIONS = ("success", "failure", "time_out", "diverged")
+_EPISODE_FIELDS = {"return": np.float64, "length": np.int64, "success": bool, "diverged": bool, "failed": bool}
+"""Per-episode results as each environment's first episode ends (``failed``: ended by the task or divergence)."""
 
 
 def run_episodes(
@@ -24,8 +23,7 @@ def run_episodes(
     randomization: DomainRandomization,
     seed: int,
     policy: Policy,
-    quantization: float = 0.0,
-    jitter_substeps: int = 0,
+    loop: LoopTerms = NO_LOOP_TERMS,
     record: bool = False,
 ) -> dict[str, np.ndarray]:
     """One episode in each of sim.num_envs environments.
@@ -36,15 +34,9 @@ def run_episodes(
     (T, N, A) and reward (T, N), each at the state a step reached. Steps past an episode's length
     belong to the next episode of that environment (it resets itself); cut them at ``length``.
     """
-    env = TaskEnv(task, sim, randomization, seed, quantization, jitter_substeps)
+    env = TaskEnv(task, sim, randomization, seed, loop)
     n = env.n
-    out = {
-        "return": np.zeros(n),
-        "length": np.zeros(n, dtype=np.int64),
-        "success": np.zeros(n, dtype=bool),
-        "diverged": np.zeros(n, dtype=bool),
-        "failed": np.zeros(n, dtype=bool),
-    }
+    out = {key: np.zeros(n, dtype=dtype) for key, dtype in _EPISODE_FIELDS.items()}
     saturated = np.zeros(n)
     smoothness = np.zeros(n)
     finished = np.zeros(n, dtype=bool)
@@ -76,16 +68,18 @@ def run_episodes(
     length = np.maximum(out["length"], 1)
     out["torque_saturation"] = saturated / length
     out["action_smoothness"] = smoothness / length
-    out["termination"] = np.where(
-        out["diverged"], "diverged", np.where(out["failed"], "failure", np.where(out["success"], "success", "time_out"))
-    )
-    del out["failed"]
+    out["termination"] = termination_labels(out.pop("failed"), out["diverged"], out["success"])
     if record:
         out["start"] = start
         out["joint_pos"] = np.array(positions)
         out["actions"] = np.array(actions)
         out["reward"] = np.array(rewards)
     return out
+
+
+def termination_labels(failed: np.ndarray, diverged: np.ndarray, success: np.ndarray) -> np.ndarray:
+    """One of TERMINATIONS per episode: diverged beats failure beats success beats time_out."""
+    return np.where(diverged, "diverged", np.where(failed, "failure", np.where(success, "success", "time_out")))
 
 
 def zero_action_policy(num_actions: int) -> Policy:

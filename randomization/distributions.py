@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from randomization.params import PARAM_FIELDS, ParamBatch, ParamError
+from randomization.params import NEUTRAL, PARAM_FIELDS, ParamBatch, ParamError
 
 if TYPE_CHECKING:
     from robots import Robot
@@ -156,7 +156,8 @@ class DomainRandomization:
 
 
 _SCALES = ("link_mass_scale", "link_inertia_scale", "pd_gain_scale", "torque_limit_scale")
-_NEUTRAL = {f.name: 1.0 if f.name in _SCALES else 0.0 for f in fields(DomainRandomization)}
+# The physical fields share ParamBatch's neutral values; latency, noise, bias and pushes are off at 0.
+_NEUTRAL = {f.name: NEUTRAL.get(f.name, 0.0) for f in fields(DomainRandomization)}
 _CONSTRAINTS: dict[str, dict] = {
     **{name: {"positive": True} for name in _SCALES},
     "link_com_offset_m": {},

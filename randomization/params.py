@@ -42,7 +42,8 @@ LINK_FIELDS = ("link_mass_scale", "link_com_offset_m", "link_inertia_scale")
 JOINT_FIELDS = ("joint_damping_delta", "joint_friction_delta", "joint_armature_delta")
 ACTUATOR_FIELDS = ("pd_gain_scale", "torque_limit_scale")
 PARAM_FIELDS = LINK_FIELDS + JOINT_FIELDS + ACTUATOR_FIELDS
-_NEUTRAL = {name: 0.0 if name.endswith(("_delta", "_offset_m")) else 1.0 for name in PARAM_FIELDS}
+NEUTRAL: dict[str, float] = {name: 0.0 if name.endswith(("_delta", "_offset_m")) else 1.0 for name in PARAM_FIELDS}
+"""The value of each field that leaves the robot nominal: 1 for scales, 0 for deltas and offsets."""
 
 
 @dataclass(frozen=True)
@@ -133,7 +134,7 @@ class ParamBatch:
             "pd_gain_scale": (n, na),
             "torque_limit_scale": (n, na),
         }
-        return cls(**{k: np.full(s, _NEUTRAL[k]) for k, s in shapes.items()})
+        return cls(**{k: np.full(s, NEUTRAL[k]) for k, s in shapes.items()})
 
     @classmethod
     def from_params(
@@ -168,7 +169,7 @@ class ParamBatch:
 
     def non_nominal(self) -> tuple[str, ...]:
         """Fields that differ from nominal in any environment."""
-        return tuple(name for name in PARAM_FIELDS if np.any(getattr(self, name) != _NEUTRAL[name]))
+        return tuple(name for name in PARAM_FIELDS if np.any(getattr(self, name) != NEUTRAL[name]))
 
     def validate(self, robot: Robot) -> None:
         for name in PARAM_FIELDS:

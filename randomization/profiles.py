@@ -1,113 +1,181 @@
 """Reality profiles: what the training simulator does not model, or models wrongly.
 
-A profile is one fixed world (not a distribution): systematic inertial errors and an unmodelled
-payload, joint friction with stiction, armature error, an actuator model (torque saturation, a
-torque-speed limit, PD gain error, first-order motor lag), action latency and control-period
-jitter, sensor noise, bias and quantisation, and the proxy's own (finer) integration timestep.
+A profile is one fixed world (not a distribution). Its terms are split by where they act, so that
+each reaches the one place that applies it and a world is never built with half a profile:
+
+- ``PhysicsTerms`` -- systematic inertial errors, joint friction, damping and armature, torque
+  saturation and PD gain error. Every backend can express them: they compose onto any
+  ``ParamBatch`` (relative to nominal) through ``PhysicsTerms.compose``.
+- ``ProxyTerms`` -- what only the reality proxy models: an unmodelled payload, stiction, a
+  torque-speed limit, first-order motor lag and the proxy's own (finer) integration timestep.
+  The proxy backend takes the whole profile and applies its physics and proxy terms itself.
+- ``LoopTerms`` -- properties of the control loop, not of physics: action latency, control-period
+  jitter, sensor noise, bias and quantisation. One argument of the task environment.
+
 The ``nominal`` profile is the training simulator's nominal world: the proxy then reproduces
 MuJoCo within the parity tolerance.
 
 Profiles are data: ``PROFILES`` holds nominal, mild, moderate and severe, and
-``RealityProfile.from_dict`` reads user-defined ones from config (unknown keys name the key).
+``RealityProfile.from_dict`` reads user-defined ones from one flat table per profile (each key
+belongs to exactly one group; unknown keys name the key).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, fields, replace
 
-from randomization.distributions import DomainRandomization, Range
-from randomization.params import ParamError
+from randomization.params import ParamBatch, ParamError
+
+
+def _check_finite(terms: object, key: str) -> None:
+    for f in fields(terms):
+        value = getattr(terms, f.name)
+        if isinstance(value, str):
+            continue
+        values = value if isinstance(value, tuple) else (value,)
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
+            raise ParamError(f"{key}.{f.name}: expected finite numbers, got {value!r}")
+
+
+def _check_non_negative(terms: object, key: str, names: tuple[str, ...]) -> None:
+    for name in names:
+        if getattr(terms, name) < 0:
+            raise ParamError(f"{key}.{name}: must be >= 0, got {getattr(terms, name)}")
+
+
+def _check_integer(terms: object, key: str, names: tuple[str, ...]) -> None:
+    for name in names:
+        if int(getattr(terms, name)) != getattr(terms, name):
+            raise ParamError(f"{key}.{name}: must be an integer, got {getattr(terms, name)}")
 
 
 @dataclass(frozen=True)
-class RealityProfile:
-    name: str
+class PhysicsTerms:
+    """Errors every backend expresses through ``ParamBatch``."""
+
     mass_error: float = 0.0
     """Every link's mass (and its inertia) x (1 + mass_error)."""
     inertia_error: float = 0.0
     """Every link's rotational inertia additionally x (1 + inertia_error)."""
     com_offset_m: float = 0.0
     """Every link's COM shifted by this along each axis of its frame (m)."""
-    payload_mass_fraction: float = 0.0
-    """An unmodelled point mass on the payload link, as a fraction of that link's mass."""
-    payload_link: str = ""
-    """Link carrying the payload ('' = the last massive link)."""
-    payload_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """Payload position in the payload link's frame, relative to the link's COM (m)."""
     coulomb_friction: float = 0.0
     """Coulomb friction added to every joint (N·m or N)."""
-    stiction_ratio: float = 1.0
-    """Static over sliding friction (>= 1): a joint at rest breaks away only above ratio x friction."""
     viscous_damping: float = 0.0
     """Viscous damping added to every joint (N·m·s/rad or N·s/m)."""
     armature_error: float = 0.0
     """Rotor inertia added to every joint (kg·m² or kg)."""
     torque_limit_scale: float = 1.0
     """Actuator saturation: the torque limit x scale."""
-    torque_speed_limit: float = 0.0
-    """Torque-speed limit: the available torque falls linearly to 0 at this multiple of the URDF
-    velocity limit (0 = no limit)."""
     pd_gain_error: float = 0.0
     """PD gains x (1 + pd_gain_error)."""
-    motor_time_constant_s: float = 0.0
-    """First-order lag between commanded and applied torque (0 = none)."""
-    latency_steps: int = 0
-    """Action latency in control steps."""
-    jitter_substeps: int = 0
-    """Control-period jitter: each control step lasts decimation +- up to this many physics steps."""
-    noise_scale: float = 0.0
-    """Sensor noise, as a multiple of each observation term's noise std."""
-    bias_scale: float = 0.0
-    """Constant per-episode sensor bias, as a multiple of each term's noise std."""
-    quantization: float = 0.0
-    """Encoder resolution of measured joint positions (rad or m; 0 = none)."""
-    timestep_divisor: int = 1
-    """The proxy integrates at the robot's timestep / divisor."""
 
-    def validate(self, where: str = "profile") -> RealityProfile:
-        key = f"{where}.{self.name}"
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name in ("name", "payload_link"):
-                continue
-            values = value if isinstance(value, tuple) else (value,)
-            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
-                raise ParamError(f"{key}.{f.name}: expected finite numbers, got {value!r}")
-        non_negative = (
-            "com_offset_m",
-            "payload_mass_fraction",
-            "coulomb_friction",
-            "viscous_damping",
-            "armature_error",
-            "torque_speed_limit",
-            "motor_time_constant_s",
-            "latency_steps",
-            "jitter_substeps",
-            "noise_scale",
-            "bias_scale",
-            "quantization",
-        )
-        for name in non_negative:
-            if getattr(self, name) < 0:
-                raise ParamError(f"{key}.{name}: must be >= 0, got {getattr(self, name)}")
+    def validate(self, key: str) -> None:
+        _check_finite(self, key)
+        _check_non_negative(self, key, ("com_offset_m", "coulomb_friction", "viscous_damping", "armature_error"))
         for name in ("mass_error", "inertia_error", "pd_gain_error"):
             if getattr(self, name) <= -1:
                 raise ParamError(f"{key}.{name}: must be > -1 (a scale of 1 + error), got {getattr(self, name)}")
         if self.torque_limit_scale <= 0:
             raise ParamError(f"{key}.torque_limit_scale: must be > 0, got {self.torque_limit_scale}")
+
+    def compose(self, params: ParamBatch) -> ParamBatch:
+        """``params`` (relative to nominal) with these errors on top: scales multiply, deltas add.
+
+        Composing onto nominal gives exactly the profile's values (1.0 x s == s, 0.0 + d == d), and
+        the result is still relative to nominal, so applying it never compounds.
+        """
+        return ParamBatch(
+            link_mass_scale=params.link_mass_scale * (1 + self.mass_error),
+            link_com_offset_m=params.link_com_offset_m + self.com_offset_m,
+            link_inertia_scale=params.link_inertia_scale * (1 + self.inertia_error),
+            joint_damping_delta=params.joint_damping_delta + self.viscous_damping,
+            joint_friction_delta=params.joint_friction_delta + self.coulomb_friction,
+            joint_armature_delta=params.joint_armature_delta + self.armature_error,
+            pd_gain_scale=params.pd_gain_scale * (1 + self.pd_gain_error),
+            torque_limit_scale=params.torque_limit_scale * self.torque_limit_scale,
+        )
+
+
+@dataclass(frozen=True)
+class ProxyTerms:
+    """What only the reality proxy models (no training simulator here expresses these)."""
+
+    payload_mass_fraction: float = 0.0
+    """An unmodelled point mass on the payload link, as a fraction of that link's mass."""
+    payload_link: str = ""
+    """Link carrying the payload ('' = the last massive link)."""
+    payload_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Payload position in the payload link's frame, relative to the link's COM (m)."""
+    stiction_ratio: float = 1.0
+    """Static over sliding friction (>= 1): a joint at rest breaks away only above ratio x friction."""
+    torque_speed_limit: float = 0.0
+    """Torque-speed limit: the available torque falls linearly to 0 at this multiple of the URDF
+    velocity limit (0 = no limit)."""
+    motor_time_constant_s: float = 0.0
+    """First-order lag between commanded and applied torque (0 = none)."""
+    timestep_divisor: int = 1
+    """The proxy integrates at the robot's timestep / divisor."""
+
+    def validate(self, key: str) -> None:
+        _check_finite(self, key)
+        _check_non_negative(self, key, ("payload_mass_fraction", "torque_speed_limit", "motor_time_constant_s"))
         if self.stiction_ratio < 1:
             raise ParamError(f"{key}.stiction_ratio: must be >= 1, got {self.stiction_ratio}")
-        for name in ("latency_steps", "jitter_substeps", "timestep_divisor"):
-            if int(getattr(self, name)) != getattr(self, name):
-                raise ParamError(f"{key}.{name}: must be an integer, got {getattr(self, name)}")
+        _check_integer(self, key, ("timestep_divisor",))
         if self.timestep_divisor < 1:
             raise ParamError(f"{key}.timestep_divisor: must be >= 1, got {self.timestep_divisor}")
+
+
+@dataclass(frozen=True)
+class LoopTerms:
+    """The control loop's imperfections, applied by the task environment in every backend."""
+
+    latency_steps: int = 0
+    """Action latency in control steps (added to any latency the DR draws)."""
+    jitter_substeps: int = 0
+    """Control-period jitter: each control step lasts decimation +- up to this many physics steps."""
+    noise_scale: float = 0.0
+    """Sensor noise, as a multiple of each observation term's noise std (added to the DR's draw)."""
+    bias_scale: float = 0.0
+    """Constant per-episode sensor bias, as a multiple of each term's noise std (added to the DR's draw)."""
+    quantization: float = 0.0
+    """Encoder resolution of measured joint positions (rad or m; 0 = none)."""
+
+    def validate(self, key: str) -> None:
+        _check_finite(self, key)
+        _check_non_negative(self, key, tuple(f.name for f in fields(self)))
+        _check_integer(self, key, ("latency_steps", "jitter_substeps"))
+
+
+_GROUPS = {"physics": PhysicsTerms, "proxy": ProxyTerms, "loop": LoopTerms}
+_GROUP_OF = {f.name: group for group, cls in _GROUPS.items() for f in fields(cls)}
+"""Each flat profile key -> the group that holds it."""
+
+
+@dataclass(frozen=True)
+class RealityProfile:
+    """One named world: physics, proxy and loop terms (see the module docstring)."""
+
+    name: str
+    physics: PhysicsTerms = PhysicsTerms()
+    proxy: ProxyTerms = ProxyTerms()
+    loop: LoopTerms = LoopTerms()
+
+    def validate(self, where: str = "profile") -> RealityProfile:
+        key = f"{where}.{self.name}"
+        for group in _GROUPS:
+            getattr(self, group).validate(key)
         return self
 
     def to_dict(self) -> dict:
-        data = asdict(self)
-        data["payload_offset_m"] = list(self.payload_offset_m)
+        """One flat table: name and every term (the form profiles files and episode tables hold)."""
+        data = {"name": self.name}
+        for group in _GROUPS:
+            terms = getattr(self, group)
+            data.update({f.name: getattr(terms, f.name) for f in fields(terms)})
+        data["payload_offset_m"] = list(self.proxy.payload_offset_m)
         return data
 
     @classmethod
@@ -115,47 +183,44 @@ class RealityProfile:
         name = data.get("name")
         if not isinstance(name, str) or not name:
             raise ParamError(f"{where}: a profile needs a name")
-        known = {f.name for f in fields(cls)}
-        for k in data:
-            if k not in known:
-                raise ParamError(f"{where}.{name}.{k}: unknown key (known: {', '.join(sorted(known))})")
-        values = dict(data)
-        if "payload_offset_m" in values:
-            offset = values["payload_offset_m"]
+        grouped: dict[str, dict] = {group: {} for group in _GROUPS}
+        for k, value in data.items():
+            if k == "name":
+                continue
+            if k not in _GROUP_OF:
+                known = sorted(["name", *_GROUP_OF])
+                raise ParamError(f"{where}.{name}.{k}: unknown key (known: {', '.join(known)})")
+            grouped[_GROUP_OF[k]][k] = value
+        if "payload_offset_m" in grouped["proxy"]:
+            offset = grouped["proxy"]["payload_offset_m"]
             if not (isinstance(offset, (list, tuple)) and len(offset) == 3):
                 raise ParamError(f"{where}.{name}.payload_offset_m: expected [x, y, z] in metres")
-            values["payload_offset_m"] = tuple(offset)
-        return cls(**values).validate(where)
+            grouped["proxy"]["payload_offset_m"] = tuple(offset)
+        terms = {group: _GROUPS[group](**values) for group, values in grouped.items()}
+        return cls(name, **terms).validate(where)
 
-    def with_value(self, field_name: str, value: float) -> RealityProfile:
-        return replace(self, **{field_name: value}).validate()
+    def with_value(self, key: str, value: float) -> RealityProfile:
+        """This profile with one flat key (e.g. ``mass_error``) set to ``value``, validated."""
+        if key not in _GROUP_OF:
+            raise ParamError(f"profile.{self.name}.{key}: unknown key")
+        group = _GROUP_OF[key]
+        return replace(self, **{group: replace(getattr(self, group), **{key: value})}).validate()
 
-    def randomization(self) -> DomainRandomization:
-        """The world terms expressible as (degenerate) DR ranges, for the task environment."""
+    def value(self, key: str) -> float:
+        """The value of one flat key."""
+        return getattr(getattr(self, _GROUP_OF[key]), key)
 
-        def fixed(x: float) -> Range:
-            return Range(float(x), float(x))
 
-        return DomainRandomization(
-            link_mass_scale=fixed(1 + self.mass_error),
-            link_com_offset_m=fixed(self.com_offset_m),
-            link_inertia_scale=fixed(1 + self.inertia_error),
-            joint_damping_delta=fixed(self.viscous_damping),
-            joint_friction_delta=fixed(self.coulomb_friction),
-            joint_armature_delta=fixed(self.armature_error),
-            pd_gain_scale=fixed(1 + self.pd_gain_error),
-            torque_limit_scale=fixed(self.torque_limit_scale),
-            action_latency_steps=fixed(self.latency_steps),
-            obs_noise_scale=fixed(self.noise_scale),
-            obs_bias_scale=fixed(self.bias_scale),
-        ).validate()
+def make_profile(name: str, **terms) -> RealityProfile:
+    """A validated profile from flat keyword terms (``mass_error=0.1, latency_steps=1, ...``)."""
+    return RealityProfile.from_dict({"name": name, **terms})
 
 
 PROFILES: dict[str, RealityProfile] = {
-    p.name: p.validate()
+    p.name: p
     for p in (
-        RealityProfile("nominal"),
-        RealityProfile(
+        make_profile("nominal"),
+        make_profile(
             "mild",
             mass_error=0.05,
             inertia_error=0.05,
@@ -172,7 +237,7 @@ PROFILES: dict[str, RealityProfile] = {
             quantization=0.001,
             timestep_divisor=1,
         ),
-        RealityProfile(
+        make_profile(
             "moderate",
             mass_error=0.1,
             inertia_error=0.1,
@@ -193,7 +258,7 @@ PROFILES: dict[str, RealityProfile] = {
             quantization=0.002,
             timestep_divisor=2,
         ),
-        RealityProfile(
+        make_profile(
             "severe",
             mass_error=0.2,
             inertia_error=0.2,

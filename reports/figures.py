@@ -12,6 +12,7 @@ import plotly.colors
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
+from pipeline.artifacts import ACTION_PREFIX, JOINT_POSITION_PREFIX, TRAIN_LOG_EVAL_COLUMN
 from pipeline.metrics import robustness_summary
 from reports.inputs import Evaluation, ReportInput
 
@@ -62,7 +63,7 @@ def _groups(evaluations: list[Evaluation]) -> dict[str, list[Evaluation]]:
 
 
 def robustness(evaluations: list[Evaluation]) -> go.Figure | None:
-    parameters = list(dict.fromkeys(p for e in evaluations for p in e.summary.get("robustness", {})))
+    parameters = list(dict.fromkeys(p for e in evaluations for p in e.summary.robustness))
     if not parameters:
         return None
     cols = min(4, len(parameters))
@@ -70,13 +71,11 @@ def robustness(evaluations: list[Evaluation]) -> go.Figure | None:
     fig = make_subplots(rows=nrows, cols=cols, subplot_titles=[esc(p) for p in parameters], vertical_spacing=0.12)
     for g, (group, members) in enumerate(_groups(evaluations).items()):
         for p, parameter in enumerate(parameters):
-            curves = [
-                e.summary["robustness"][parameter] for e in members if parameter in e.summary.get("robustness", {})
-            ]
+            curves = [e.summary.robustness[parameter] for e in members if parameter in e.summary.robustness]
             if not curves:
                 continue
-            severities = curves[0]["severities"]
-            scores = np.mean([c["mean_scores"] for c in curves], axis=0)
+            severities = list(curves[0].severities)
+            scores = np.mean([c.mean_scores for c in curves], axis=0)
             row, col = p // cols + 1, p % cols + 1
             fig.add_trace(
                 go.Scatter(
@@ -132,8 +131,8 @@ def training(evaluations: list[Evaluation]) -> go.Figure | None:
             row=1,
             col=1,
         )
-        evaluated = log.dropna(subset=["eval_success_rate"]) if "eval_success_rate" in log else log.iloc[0:0]
-        y = evaluated["eval_success_rate"] if len(evaluated) else log["episode_success_rate"]
+        evaluated = log.dropna(subset=[TRAIN_LOG_EVAL_COLUMN]) if TRAIN_LOG_EVAL_COLUMN in log else log.iloc[0:0]
+        y = evaluated[TRAIN_LOG_EVAL_COLUMN] if len(evaluated) else log["episode_success_rate"]
         x = evaluated["iteration"] if len(evaluated) else log["iteration"]
         fig.add_trace(
             go.Scatter(
@@ -150,25 +149,23 @@ def training(evaluations: list[Evaluation]) -> go.Figure | None:
 
 def correlation(report_input: ReportInput) -> go.Figure | None:
     """Source against target score per policy of a sweep, per target, with SRCC and MMRV."""
-    correlations = report_input.summary.get("correlation", {})
+    correlations = report_input.summary.correlation
     if not correlations:
         return None
     targets = list(correlations)
     cols = min(3, len(targets))
     nrows = math.ceil(len(targets) / cols)
     titles = [
-        f"{esc(t)}: SRCC {c['spearman']:+.2f}, MMRV {c['mmrv']:.3f}"
-        if np.isfinite(c["spearman"])
-        else f"{esc(t)}: SRCC n/a"
+        f"{esc(t)}: SRCC {c.spearman:+.2f}, MMRV {c.mmrv:.3f}" if np.isfinite(c.spearman) else f"{esc(t)}: SRCC n/a"
         for t, c in correlations.items()
     ]
     fig = make_subplots(rows=nrows, cols=cols, subplot_titles=titles, vertical_spacing=0.15)
     levels = {e.label: e.level for e in report_input.evaluations}
     level_color = {level: _color(i) for i, level in enumerate(dict.fromkeys(levels.values()))}
     for k, c in enumerate(correlations.values()):
-        policies = list(c["source_scores"])
-        x = [c["source_scores"][p] for p in policies]
-        y = [c["target_scores"][p] for p in policies]
+        policies = list(c.source_scores)
+        x = [c.source_scores[p] for p in policies]
+        y = [c.target_scores[p] for p in policies]
         low, high = min(x + y), max(x + y)
         row, col = k // cols + 1, k % cols + 1
         fig.add_trace(
@@ -207,8 +204,14 @@ def trajectories(evaluation: Evaluation, episode: int = 0) -> go.Figure | None:
     if table is None or table.empty:
         return None
     table = table[table["episode"] == episode]
-    series = [c for c in table.columns if c.startswith("q/")] + [c for c in table.columns if c.startswith("a/")]
-    titles = [("position " if c.startswith("q/") else "action ") + esc(c[2:]) for c in series]
+    positions = [c for c in table.columns if c.startswith(JOINT_POSITION_PREFIX)]
+    series = positions + [c for c in table.columns if c.startswith(ACTION_PREFIX)]
+    titles = [
+        f"position {esc(c[len(JOINT_POSITION_PREFIX) :])}"
+        if c in positions
+        else f"action {esc(c[len(ACTION_PREFIX) :])}"
+        for c in series
+    ]
     fig = make_subplots(rows=len(series), cols=1, shared_xaxes=True, subplot_titles=titles, vertical_spacing=0.04)
     for d, (domain, rows) in enumerate(table.groupby("domain", sort=False)):
         for s, column in enumerate(series):

@@ -1,22 +1,40 @@
-"""What a report is built from: evaluate and sweep output folders, read as files.
+"""What a report is built from: evaluate and sweep output folders, read through :mod:`pipeline.artifacts`.
 
 An evaluate folder gives one :class:`Evaluation`; a sweep folder gives one per finished cell (its
 ``cells/<level>-seed<seed>/eval``), with the sweep's own summary for the per-level gaps and the
 correlations. Optional files (trajectories, parity, training logs) may be missing in outputs of
-older versions; the report then says so in the section instead of failing.
+older versions; the report then says so in the section instead of failing. A file that is there
+but malformed is an :class:`~pipeline.artifacts.ArtifactError` naming the file and the field.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pandas as pd
 
+from pipeline.artifacts import (
+    CellRecord,
+    EvaluationSummary,
+    ParityRecord,
+    SweepSummary,
+    TrainSummary,
+    experiment_name,
+    read_episodes,
+    read_evaluation_summary,
+    read_manifest,
+    read_parity,
+    read_result_summary,
+    read_train_log,
+    read_train_summary,
+    read_trajectories,
+)
+
 
 class ReportError(ValueError):
-    """The report cannot be built from these folders; the message names the file and the problem."""
+    """The report cannot be built from these folders (none given, not an output folder, no finished
+    sweep cell); the message names the folder and the problem."""
 
 
 @dataclass(frozen=True)
@@ -29,14 +47,14 @@ class Evaluation:
     """The DR level it was trained with ('' outside a sweep)."""
     seed: int | None
     eval_dir: Path
-    summary: dict
+    summary: EvaluationSummary
     episodes: pd.DataFrame
     manifest: dict
     policy_dir: Path | None = None
-    train_summary: dict | None = None
+    train_summary: TrainSummary | None = None
     train_manifest: dict | None = None
     train_log: pd.DataFrame | None = None
-    parity: dict | None = None
+    parity: ParityRecord | None = None
     trajectories: pd.DataFrame | None = None
 
 
@@ -46,37 +64,15 @@ class ReportInput:
     """'evaluate' or 'sweep'."""
     path: Path
     name: str
-    summary: dict
+    summary: EvaluationSummary | SweepSummary
     evaluations: list[Evaluation]
-    failed_cells: list[dict] = field(default_factory=list)
+    failed_cells: list[CellRecord] = field(default_factory=list)
 
 
-def read_json(path: Path, required: bool = True) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        if required:
-            raise ReportError(f"{path}: missing") from None
-        return None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ReportError(f"{path}: not valid JSON ({exc})") from None
-
-
-def read_parquet(path: Path, required: bool = True) -> pd.DataFrame | None:
-    if not path.is_file():
-        if required:
-            raise ReportError(f"{path}: missing")
-        return None
-    try:
-        return pd.read_parquet(path)
-    except (OSError, ValueError) as exc:
-        raise ReportError(f"{path}: unreadable Parquet ({str(exc).splitlines()[0]})") from None
-
-
-def _policy_dir(eval_dir: Path, summary: dict) -> Path | None:
+def _policy_dir(eval_dir: Path, summary: EvaluationSummary) -> Path | None:
     """The trained policy folder an evaluation came from: its sibling in a sweep cell, or the path
     the evaluate stage recorded (relative to where it ran, usually the repository root)."""
-    for candidate in (eval_dir.parent / "policy", Path(summary.get("policy", ""))):
+    for candidate in (eval_dir.parent / "policy", Path(summary.policy)):
         if (candidate / "summary.json").is_file():
             return candidate
     return None
@@ -84,25 +80,36 @@ def _policy_dir(eval_dir: Path, summary: dict) -> Path | None:
 
 def load_evaluation(eval_dir: Path, label: str | None = None, level: str = "", seed: int | None = None) -> Evaluation:
     eval_dir = Path(eval_dir)
-    summary = read_json(eval_dir / "summary.json")
-    if "targets" not in summary or "source" not in summary:
-        raise ReportError(f"{eval_dir}/summary.json: not an evaluate summary (no 'source' or 'targets')")
+    summary = read_evaluation_summary(eval_dir)
     policy_dir = _policy_dir(eval_dir, summary)
     return Evaluation(
-        label=label or summary.get("experiment") or summary.get("task", eval_dir.name),
+        label=label or experiment_name(summary.experiment, summary.task),
         level=level,
         seed=seed,
         eval_dir=eval_dir,
         summary=summary,
-        episodes=read_parquet(eval_dir / "episodes.parquet"),
-        manifest=read_json(eval_dir / "manifest.json", required=False) or {},
+        episodes=read_episodes(eval_dir),
+        manifest=read_manifest(eval_dir, required=False) or {},
         policy_dir=policy_dir,
-        train_summary=read_json(policy_dir / "summary.json", required=False) if policy_dir else None,
-        train_manifest=read_json(policy_dir / "manifest.json", required=False) if policy_dir else None,
-        train_log=read_parquet(policy_dir / "train_log.parquet", required=False) if policy_dir else None,
-        parity=read_json(eval_dir / "parity.json", required=False),
-        trajectories=read_parquet(eval_dir / "trajectories.parquet", required=False),
+        train_summary=read_train_summary(policy_dir, required=False) if policy_dir else None,
+        train_manifest=read_manifest(policy_dir, required=False) if policy_dir else None,
+        train_log=read_train_log(policy_dir, required=False) if policy_dir else None,
+        parity=read_parity(eval_dir, required=False),
+        trajectories=read_trajectories(eval_dir, required=False),
     )
+
+
+def _load_sweep(path: Path, summary: SweepSummary) -> ReportInput:
+    evaluations, failed = [], []
+    for cell in summary.cells:
+        if not cell.ok:
+            failed.append(cell)
+            continue
+        cell_dir = path / "cells" / cell.cell
+        evaluations.append(load_evaluation(cell_dir / "eval", cell.cell, str(cell.level), cell.seed))
+    if not evaluations:
+        raise ReportError(f"{path}: the sweep has no finished cell to report")
+    return ReportInput("sweep", path, summary.experiment or path.name, summary, evaluations, failed)
 
 
 def load_input(path: Path) -> ReportInput:
@@ -110,20 +117,8 @@ def load_input(path: Path) -> ReportInput:
     path = Path(path)
     if not path.is_dir():
         raise ReportError(f"{path}: no such folder (expected an evaluate or a sweep output)")
-    summary = read_json(path / "summary.json")
-    if "cells" in summary:
-        evaluations, failed = [], []
-        for cell in summary["cells"]:
-            if cell.get("status") != "ok":
-                failed.append(cell)
-                continue
-            cell_dir = path / "cells" / cell["cell"]
-            evaluations.append(load_evaluation(cell_dir / "eval", cell["cell"], str(cell["level"]), cell["seed"]))
-        if not evaluations:
-            raise ReportError(f"{path}: the sweep has no finished cell to report")
-        name = summary.get("experiment") or path.name
-        return ReportInput("sweep", path, name, summary, evaluations, failed)
-    if "targets" in summary:
-        evaluation = load_evaluation(path)
-        return ReportInput("evaluate", path, evaluation.label, summary, [evaluation])
-    raise ReportError(f"{path}/summary.json: neither an evaluate nor a sweep summary")
+    summary = read_result_summary(path)
+    if isinstance(summary, SweepSummary):
+        return _load_sweep(path, summary)
+    evaluation = load_evaluation(path)
+    return ReportInput("evaluate", path, evaluation.label, summary, [evaluation])

@@ -39,7 +39,6 @@ pose while the others play on. Collision geometry is dropped: it duplicates the 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import uuid
 import xml.etree.ElementTree as ET
@@ -52,7 +51,11 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.urdf import UrdfJoint, UrdfTree
 
-MOVING_JOINT_TYPES = ("revolute", "continuous", "prismatic")
+from pipeline.artifacts import ACTION_PREFIX as A
+from pipeline.artifacts import EVALUATION_SUMMARY, TRAJECTORIES, read_evaluation_summary, read_trajectories
+from pipeline.artifacts import JOINT_POSITION_PREFIX as Q
+from robots.geometry import MOVABLE_JOINT_TYPES, axis_angle_matrices, parse_numbers, rpy_to_matrix_expanded
+
 MIN_SPACING_M = 1.0
 # Tableau-10: distinct at a glance, and the same colour marks a domain in every plot and label.
 PALETTE_RGB = [
@@ -84,31 +87,11 @@ def write_recording(
     column names no joint of the URDF, or a requested domain is not in the table.
     """
     eval_dir, out_path = Path(eval_dir), Path(out_path)
-    traj_path, urdf_path = eval_dir / "trajectories.parquet", eval_dir / "robot.urdf"
-    for path in (traj_path, urdf_path):
-        if not path.is_file():
-            raise ValueError(f"{path}: missing; a recording needs an evaluate output folder with {path.name}")
-    table = pd.read_parquet(traj_path)
-    tree = UrdfTree.from_file_path(urdf_path)
-    q_joints = [c.removeprefix("q/") for c in table.columns if c.startswith("q/")]
-    a_joints = [c.removeprefix("a/") for c in table.columns if c.startswith("a/")]
-    unknown = [j for j in q_joints if tree.get_joint_by_name(j) is None]
-    if unknown:
-        raise ValueError(f"{traj_path}: q/ columns {unknown} name no joint of {urdf_path}")
-
-    all_domains = list(dict.fromkeys(table["domain"]))
-    domains = all_domains if domains is None else list(domains)
-    missing = [d for d in domains if d not in all_domains]
-    if missing:
-        raise ValueError(f"{traj_path}: no domain {missing}; it has {all_domains}")
-    episode_ids = sorted(table["episode"].unique())[:episodes]
-    table = table[table["domain"].isin(domains) & table["episode"].isin(episode_ids)]
-    table = table.sort_values(["domain", "episode", "step"])
-    if table.empty:
-        raise ValueError(f"{traj_path}: no rows for episodes {episode_ids} of domains {domains}")
-
-    summary_path = eval_dir / "summary.json"
-    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    urdf_path = eval_dir / "robot.urdf"
+    table, tree, q_joints, a_joints, domains, episode_ids = _read_episodes(eval_dir, episodes, domains)
+    summary_path = eval_dir / EVALUATION_SUMMARY
+    summary = read_evaluation_summary(eval_dir) if summary_path.is_file() else None
+    title = f"{summary.robot} / {summary.task}" if summary else f"{tree.name} / {eval_dir.name}"
     lo_m, hi_m = _swept_bounds_m(tree, _visual_boxes(urdf_path), _joint_values(tree, table, q_joints))
     spacing_m = max(MIN_SPACING_M, 1.5 * float(hi_m[1] - lo_m[1]))
 
@@ -117,7 +100,7 @@ def write_recording(
     rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
     try:
         rec.save(tmp_path)
-        rec.send_recording_name(f"{summary.get('robot', tree.name)} / {summary.get('task', eval_dir.name)}")
+        rec.send_recording_name(title)
         rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # URDFs are z-up
         for k in episode_ids:
             for i, domain in enumerate(domains):
@@ -145,6 +128,35 @@ def write_recording(
         tmp_path.unlink(missing_ok=True)
         raise
     return out_path
+
+
+def _read_episodes(
+    eval_dir: Path, episodes: int, domains: list[str] | None
+) -> tuple[pd.DataFrame, UrdfTree, list[str], list[str], list[str], list]:
+    """The trajectory rows to record (sorted), the URDF tree, the joint and action columns' joints,
+    the domains and the episode ids; ValueError naming the file for anything missing."""
+    traj_path, urdf_path = eval_dir / TRAJECTORIES, eval_dir / "robot.urdf"
+    for path in (traj_path, urdf_path):
+        if not path.is_file():
+            raise ValueError(f"{path}: missing; a recording needs an evaluate output folder with {path.name}")
+    table = read_trajectories(eval_dir)
+    tree = UrdfTree.from_file_path(urdf_path)
+    q_joints = [c.removeprefix(Q) for c in table.columns if c.startswith(Q)]
+    a_joints = [c.removeprefix(A) for c in table.columns if c.startswith(A)]
+    unknown = [j for j in q_joints if tree.get_joint_by_name(j) is None]
+    if unknown:
+        raise ValueError(f"{traj_path}: {Q} columns {unknown} name no joint of {urdf_path}")
+    all_domains = list(dict.fromkeys(table["domain"]))
+    domains = all_domains if domains is None else list(domains)
+    missing = [d for d in domains if d not in all_domains]
+    if missing:
+        raise ValueError(f"{traj_path}: no domain {missing}; it has {all_domains}")
+    episode_ids = sorted(table["episode"].unique())[:episodes]
+    table = table[table["domain"].isin(domains) & table["episode"].isin(episode_ids)]
+    table = table.sort_values(["domain", "episode", "step"])
+    if table.empty:
+        raise ValueError(f"{traj_path}: no rows for episodes {episode_ids} of domains {domains}")
+    return table, tree, q_joints, a_joints, domains, episode_ids
 
 
 def _log_robot(
@@ -193,7 +205,7 @@ def _log_series(
     a_joints: list[str],
 ) -> None:
     indexes = _time_columns(rows)
-    series = [(["joints", j], "q/" + j) for j in q_joints] + [(["actions", j], "a/" + j) for j in a_joints]
+    series = [(["joints", j], Q + j) for j in q_joints] + [(["actions", j], A + j) for j in a_joints]
     for parts, column in [*series, (["reward"], "reward")]:
         path = rr.new_entity_path([*prefix, *parts])
         # Named after the domain, so overlaid plots have a legend that reads "mujoco", "pybullet", ...
@@ -212,12 +224,12 @@ def _time_columns(rows: pd.DataFrame) -> list[rr.TimeColumn]:
 
 def _joint_values(tree: UrdfTree, rows: pd.DataFrame, q_joints: list[str]) -> dict[str, np.ndarray]:
     """Per-step value (rad or m) of every moving joint that is recorded, directly or through a URDF mimic."""
-    values = {j: rows["q/" + j].to_numpy(float) for j in q_joints}
+    values = {j: rows[Q + j].to_numpy(float) for j in q_joints}
     for joint in tree.joints():
         mimic = joint.mimic
         if joint.name not in values and mimic is not None and mimic.joint in values:
             values[joint.name] = mimic.multiplier * values[mimic.joint] + mimic.offset
-    return {name: v for name, v in values.items() if tree.get_joint_by_name(name).joint_type in MOVING_JOINT_TYPES}
+    return {name: v for name, v in values.items() if tree.get_joint_by_name(name).joint_type in MOVABLE_JOINT_TYPES}
 
 
 def _eye(lo_m: np.ndarray, hi_m: np.ndarray) -> rrb.EyeControls3D:
@@ -287,7 +299,7 @@ def _visual_boxes(urdf_path: Path) -> dict[str, list[tuple[np.ndarray, np.ndarra
 
 def _floats(element: ET.Element, attribute: str) -> np.ndarray:
     text = element.get(attribute)
-    return np.array([float(v) for v in text.split()]) if text else np.zeros(3)
+    return np.array(parse_numbers(text)) if text else np.zeros(3)
 
 
 def _swept_bounds_m(
@@ -318,7 +330,7 @@ def _swept_bounds_m(
         for xyz, rpy, half in link_boxes:
             centre = pos[link] + rot[link] @ xyz
             # Half extent of a rotated box along each world axis: sum_i |R[:, i]| * half_i.
-            extent = np.abs(rot[link] @ _rpy_matrix(rpy)) @ half
+            extent = np.abs(rot[link] @ rpy_to_matrix_expanded(rpy)) @ half
             lo, hi = np.minimum(lo, (centre - extent).min(axis=0)), np.maximum(hi, (centre + extent).max(axis=0))
     if not np.all(np.isfinite([lo, hi])):  # no sized visuals (meshes only) or non-finite states
         return np.zeros(3), np.zeros(3)
@@ -327,35 +339,16 @@ def _swept_bounds_m(
 
 def _child_pose(joint: UrdfJoint, value: np.ndarray, rot: dict, pos: dict) -> None:
     r_parent, p_parent = rot[joint.parent_link], pos[joint.parent_link]
-    r = r_parent @ _rpy_matrix(np.array(joint.origin_rpy))
+    r = r_parent @ rpy_to_matrix_expanded(np.array(joint.origin_rpy))
     p = p_parent + r_parent @ np.array(joint.origin_xyz)
     axis = np.array(joint.axis, float)
     axis = axis / (np.linalg.norm(axis) or 1.0)
     value = np.nan_to_num(value)
     if joint.joint_type in ("revolute", "continuous"):
-        r = r @ _axis_angle_matrix(axis, value)
+        r = r @ axis_angle_matrices(axis, value)
     elif joint.joint_type == "prismatic":
         p = p + (r @ axis) * value[:, None]
     rot[joint.child_link], pos[joint.child_link] = r, p
-
-
-def _rpy_matrix(rpy: np.ndarray) -> np.ndarray:
-    """URDF fixed-axis roll, pitch, yaw (rad): R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    (cr, cp, cy), (sr, sp, sy) = np.cos(rpy), np.sin(rpy)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
-
-
-def _axis_angle_matrix(axis: np.ndarray, angle_rad: np.ndarray) -> np.ndarray:
-    """Rotations about a unit axis, one per angle (Rodrigues): shape (len(angle_rad), 3, 3)."""
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    s, c = np.sin(angle_rad)[:, None, None], np.cos(angle_rad)[:, None, None]
-    return np.eye(3) + s * k + (1 - c) * (k @ k)
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -7,7 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from reports.gate import GateResult
+from pipeline.artifacts import PARITY
+from pipeline.gate import GateResult
 from reports.inputs import Evaluation, ReportInput
 
 TRANSFERS_BELOW = 0.05
@@ -19,7 +20,7 @@ VERDICT_RULE = (
     f"fails to transfer: the gap is at least {FAILS_FROM}; degrades: anything between "
     "(gaps in normalised score: 0 = the zero-action policy, 1 = the per-step maximum)"
 )
-EPISODE_COLUMNS = (
+EPISODE_COLUMNS = (  # the report's episode table (the columns of episodes.parquet: pipeline.artifacts)
     "policy",
     "level",
     "seed",
@@ -58,34 +59,40 @@ class HeadlineRow:
     baseline_note: str = ""
 
 
+def _evaluation_rows(report_input: ReportInput, gate: GateResult | None) -> list[HeadlineRow]:
+    gate_rows = {row.target: row for row in gate.rows} if gate else {}
+    rows = []
+    for target, t in report_input.summary.targets.items():
+        g = gate_rows.get(target)
+        gap = t.gap.as_dict()
+        rows.append(
+            HeadlineRow(
+                report_input.name,
+                target,
+                gap,
+                t.success.as_dict(),
+                verdict(gap),
+                "" if g is None else ("fail" if g.regressed else "pass"),
+                "" if g is None else (g.reason or f"increase {g.increase:+.3f}, lower bound {g.lower_bound:+.3f}"),
+            )
+        )
+    return rows
+
+
 def headline(inputs: list[ReportInput], gates: dict[str, GateResult]) -> list[HeadlineRow]:
     """Per target, per evaluated policy (or per DR level of a sweep): the gap with its CI, a verdict,
     and the check against the committed baseline where ``gates`` has one for that experiment."""
     rows = []
     for report_input in inputs:
         if report_input.kind == "evaluate":
-            gate = gates.get(report_input.name)
-            gate_rows = {row.target: row for row in gate.rows} if gate else {}
-            for target, t in report_input.summary["targets"].items():
-                g = gate_rows.get(target)
-                rows.append(
-                    HeadlineRow(
-                        report_input.name,
-                        target,
-                        t["gap"],
-                        t["success"],
-                        verdict(t["gap"]),
-                        "" if g is None else ("fail" if g.regressed else "pass"),
-                        ""
-                        if g is None
-                        else (g.reason or f"increase {g.increase:+.3f}, lower bound {g.lower_bound:+.3f}"),
-                    )
-                )
+            rows += _evaluation_rows(report_input, gates.get(report_input.name))
         else:
-            for level, targets in report_input.summary["levels"].items():
+            for level, targets in report_input.summary.levels.items():
                 for target, t in targets.items():
-                    scope = f"DR level {level}"
-                    rows.append(HeadlineRow(scope, target, t["gap"], t["target_success"], verdict(t["gap"]), ""))
+                    gap = t.gap.as_dict()
+                    rows.append(
+                        HeadlineRow(f"DR level {level}", target, gap, t.target_success.as_dict(), verdict(gap), "")
+                    )
     return rows
 
 
@@ -94,10 +101,10 @@ def gap_matrix(inputs: list[ReportInput]) -> tuple[list[str], list[str], np.ndar
     gaps: dict[str, dict[str, float]] = {}
     for report_input in inputs:
         if report_input.kind == "sweep":
-            for level, targets in report_input.summary["levels"].items():
-                gaps[f"DR level {level}"] = {d: t["gap"]["value"] for d, t in targets.items()}
+            for level, targets in report_input.summary.levels.items():
+                gaps[f"DR level {level}"] = {d: t.gap.value for d, t in targets.items()}
         else:
-            gaps[report_input.name] = {d: t["gap"]["value"] for d, t in report_input.summary["targets"].items()}
+            gaps[report_input.name] = {d: t.gap.value for d, t in report_input.summary.targets.items()}
     rows = list(gaps)
     domains = sorted({d for row in gaps.values() for d in row}, key=_domain_order)
     values = np.array([[gaps[r].get(d, np.nan) for d in domains] for r in rows], dtype=float)
@@ -110,10 +117,11 @@ def _domain_order(name: str) -> tuple[int, str]:
 
 
 def parity_rows(evaluations: list[Evaluation]) -> tuple[dict | None, str]:
-    """The parity table of the robot (the same for every policy of an experiment) and where it came from."""
+    """The parity table of the robot (the same for every policy of an experiment, in its JSON form)
+    and where it came from."""
     for evaluation in evaluations:
         if evaluation.parity is not None:
-            return evaluation.parity, str(evaluation.eval_dir / "parity.json")
+            return evaluation.parity.to_dict(), str(evaluation.eval_dir / PARITY)
     return None, ""
 
 
@@ -149,7 +157,7 @@ def provenance(evaluations: list[Evaluation]) -> list[dict]:
     out = []
     for e in evaluations:
         train_manifest = e.train_manifest or {}
-        train_summary = e.train_summary or {}
+        train_summary = e.train_summary.to_dict() if e.train_summary else {}
         out.append(
             {
                 "policy": e.label,

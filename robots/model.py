@@ -8,12 +8,12 @@ physics timestep and control decimation. A user's own URDF gets documented defau
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from robots.tomlfile import read_toml
 from robots.urdf import RobotError, UrdfJoint, UrdfModel, load_urdf
 
 ACTUATOR_KINDS = ("torque", "pd")
@@ -121,6 +121,31 @@ _ACTUATOR_KEYS = {"kind", "joints", "kp", "kd", "torque_limit"}
 
 def build_robot(urdf: UrdfModel, meta: dict, where: str) -> Robot:
     """Combine a parsed URDF with a metadata table (already read from TOML), strictly."""
+    actuator = _check_keys(meta, where)
+    joint_names = tuple(j.name for j in urdf.movable_joints)
+    by_name = {j.name: j for j in urdf.movable_joints}
+    actuated, kind = _actuated_joints(actuator, joint_names, where)
+    kp, kd = _pd_gains(actuator, actuated, kind, where)
+    torque_limit = _torque_limits(actuator, actuated, by_name, where)
+    default_pose = _default_pose(meta.get("default_pose", {}), joint_names, by_name, where)
+    timestep, decimation = _timing(meta, where)
+    return Robot(
+        name=meta.get("name", urdf.name),
+        urdf=urdf,
+        joint_names=joint_names,
+        actuated=actuated,
+        actuator_kind=kind,
+        kp=kp,
+        kd=kd,
+        torque_limit=torque_limit,
+        default_pose=default_pose,
+        timestep_s=float(timestep),
+        decimation=decimation,
+    )
+
+
+def _check_keys(meta: dict, where: str) -> dict:
+    """Reject unknown top-level and [actuator] keys; return the [actuator] table ({} when absent)."""
     unknown = set(meta) - _META_KEYS
     if unknown:
         raise RobotError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
@@ -128,7 +153,11 @@ def build_robot(urdf: UrdfModel, meta: dict, where: str) -> Robot:
     unknown = set(actuator) - _ACTUATOR_KEYS
     if unknown:
         raise RobotError(f"{where}: unknown key(s) actuator.{', actuator.'.join(sorted(unknown))}")
-    joint_names = tuple(j.name for j in urdf.movable_joints)
+    return actuator
+
+
+def _actuated_joints(actuator: dict, joint_names: tuple[str, ...], where: str) -> tuple[tuple[str, ...], str]:
+    """(actuated joints in canonical order, actuator kind); every movable joint is torque-actuated by default."""
     actuated_list = actuator.get("joints", list(joint_names))
     bad = [n for n in actuated_list if n not in joint_names]
     if bad:
@@ -137,6 +166,13 @@ def build_robot(urdf: UrdfModel, meta: dict, where: str) -> Robot:
     kind = actuator.get("kind", "torque")
     if kind not in ACTUATOR_KINDS:
         raise RobotError(f"{where}: actuator.kind must be one of {ACTUATOR_KINDS}, got {kind!r}")
+    return actuated, kind
+
+
+def _pd_gains(
+    actuator: dict, actuated: tuple[str, ...], kind: str, where: str
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(kp, kd) per actuated joint: required for a PD robot, zeros by default for a torque robot."""
     zeros = {n: 0.0 for n in actuated}
     kp = _per_joint(
         actuator.get("kp", zeros if kind == "torque" else {}),
@@ -154,7 +190,13 @@ def build_robot(urdf: UrdfModel, meta: dict, where: str) -> Robot:
     )
     if any(v < 0 for v in kp + kd):
         raise RobotError(f"{where}: actuator.kp and actuator.kd must be non-negative")
-    by_name = {j.name: j for j in urdf.movable_joints}
+    return kp, kd
+
+
+def _torque_limits(
+    actuator: dict, actuated: tuple[str, ...], by_name: dict[str, UrdfJoint], where: str
+) -> tuple[float, ...]:
+    """Per actuated joint: the metadata's value, else the URDF effort, else DEFAULT_TORQUE_LIMIT."""
     urdf_limits = {
         n: by_name[n].effort_limit if math.isfinite(by_name[n].effort_limit) else DEFAULT_TORQUE_LIMIT for n in actuated
     }
@@ -167,7 +209,13 @@ def build_robot(urdf: UrdfModel, meta: dict, where: str) -> Robot:
     )
     if any(v <= 0 for v in torque_limit):
         raise RobotError(f"{where}: actuator.torque_limit must be positive")
-    pose_table = meta.get("default_pose", {})
+    return torque_limit
+
+
+def _default_pose(
+    pose_table: dict, joint_names: tuple[str, ...], by_name: dict[str, UrdfJoint], where: str
+) -> tuple[float, ...]:
+    """Per joint: the given value (within the joint limits), else 0 kept away from the limits."""
     given = _per_joint(pose_table, joint_names, "default_pose", where, 0.0)
     default_pose = []
     for n, q in zip(joint_names, given, strict=True):
@@ -183,36 +231,24 @@ def build_robot(urdf: UrdfModel, meta: dict, where: str) -> Robot:
             margin = 0.1 * (j.upper - j.lower)
             q = float(np.clip(0.0, j.lower + margin, j.upper - margin))
         default_pose.append(q)
-    default_pose = tuple(default_pose)
+    return tuple(default_pose)
+
+
+def _timing(meta: dict, where: str) -> tuple[float | int, int]:
+    """(physics timestep in s, physics steps per control step), checked; the timestep as written."""
     timestep = meta.get("timestep_s", DEFAULT_TIMESTEP_S)
     decimation = meta.get("decimation", DEFAULT_DECIMATION)
     if not isinstance(timestep, (int, float)) or not 0 < timestep <= 0.1:
         raise RobotError(f"{where}: timestep_s must be in (0, 0.1] s, got {timestep!r}")
     if not isinstance(decimation, int) or isinstance(decimation, bool) or decimation < 1:
         raise RobotError(f"{where}: decimation must be a positive integer, got {decimation!r}")
-    return Robot(
-        name=meta.get("name", urdf.name),
-        urdf=urdf,
-        joint_names=joint_names,
-        actuated=actuated,
-        actuator_kind=kind,
-        kp=kp,
-        kd=kd,
-        torque_limit=torque_limit,
-        default_pose=default_pose,
-        timestep_s=float(timestep),
-        decimation=decimation,
-    )
+    return timestep, decimation
 
 
 def load_robot_dir(folder: Path) -> Robot:
+    """The robot in a registry folder: its robot.toml and the URDF it names (default <folder>.urdf)."""
     meta_path = folder / "robot.toml"
-    try:
-        meta = tomllib.loads(meta_path.read_text())
-    except FileNotFoundError:
-        raise RobotError(f"{meta_path}: missing robot metadata") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise RobotError(f"{meta_path}: not valid TOML ({exc})") from None
+    meta = read_toml(meta_path, RobotError, missing="missing robot metadata")
     urdf = load_urdf(folder / meta.get("urdf", f"{folder.name}.urdf"))
     return build_robot(urdf, meta, str(meta_path))
 

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-MOVABLE_JOINT_TYPES = ("revolute", "continuous", "prismatic")
+from robots.geometry import MOVABLE_JOINT_TYPES, parse_numbers, rpy_to_matrix
+
 MASSLESS_KG = 1e-6
 """Below this, a link with zero inertia is a massless frame (exporters write 0 or 1e-9)."""
 
@@ -83,9 +84,8 @@ class UrdfModel:
 def _floats(text: str | None, n: int, default: float, what: str) -> tuple[float, ...]:
     if text is None:
         return (default,) * n
-    parts = text.split()
     try:
-        values = tuple(float(p) for p in parts)
+        values = parse_numbers(text)
     except ValueError:
         raise RobotError(f"{what}: expected {n} numbers, got {text!r}") from None
     if len(values) != n or not all(math.isfinite(v) for v in values):
@@ -97,23 +97,6 @@ def _attr_float(elem: ET.Element | None, key: str, default: float, what: str) ->
     if elem is None or elem.get(key) is None:
         return default
     return _floats(elem.get(key), 1, default, f"{what} {key}")[0]
-
-
-def rpy_to_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
-    """URDF fixed-axis roll-pitch-yaw: R = Rz(yaw) @ Ry(pitch) @ Rx(roll)."""
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = (
-        math.cos(r),
-        math.sin(r),
-        math.cos(p),
-        math.sin(p),
-        math.cos(y),
-        math.sin(y),
-    )
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return rz @ ry @ rx
 
 
 def _parse_inertial(link: ET.Element, where: str) -> LinkInertial | None:
@@ -211,7 +194,11 @@ def resolve_mesh_path(filename: str, urdf_dir: Path) -> Path | None:
 
 
 def parse_urdf(text: str, path: Path | None = None) -> UrdfModel:
-    """Parse and validate URDF text; raise RobotError with one readable line on bad input."""
+    """Parse and validate URDF text; raise RobotError with one readable line on bad input.
+
+    The element tree is sanitised in place while it is read (meshes, token inertials, Gazebo and
+    transmission tags removed; axes normalised; limits rewritten) and serialised as the physics URDF.
+    """
     where = str(path) if path is not None else "URDF"
     try:
         root = ET.fromstring(text)
@@ -222,7 +209,33 @@ def parse_urdf(text: str, path: Path | None = None) -> UrdfModel:
     urdf_dir = path.parent if path is not None else Path.cwd()
     notes: list[str] = []
     meshes: dict[str, str] = {}
+    link_names, inertials = _parse_links(root, where, urdf_dir, notes, meshes)
+    joints = _parse_joints(root, where, link_names, notes)
+    root_link = _find_root(link_names, joints, where)
+    if not any(j.type in MOVABLE_JOINT_TYPES for j in joints):
+        raise RobotError(f"{where}: no movable joints")
+    _drop_engine_tags(root)
+    physics = ET.tostring(root, encoding="unicode")
+    return UrdfModel(
+        root.get("name") or "robot",
+        path,
+        tuple(joints),
+        tuple(inertials),
+        root_link,
+        physics,
+        meshes,
+        tuple(notes),
+    )
 
+
+def _parse_links(
+    root: ET.Element, where: str, urdf_dir: Path, notes: list[str], meshes: dict[str, str]
+) -> tuple[list[str], list[LinkInertial]]:
+    """Every <link>, in document order: its name (unique) and its inertial, if it carries mass.
+
+    Sanitises the links in place: token inertials of massless frames and mesh shapes are removed
+    (see :func:`_drop_meshes`); each change is added to ``notes``.
+    """
     link_names: list[str] = []
     inertials: list[LinkInertial] = []
     for link in root.findall("link"):
@@ -240,128 +253,172 @@ def parse_urdf(text: str, path: Path | None = None) -> UrdfModel:
             # exactly the same massless link (Pinocchio's recomposed inertias skip it).
             link.remove(link.find("inertial"))
             notes.append(f"link '{name}': zero-inertia, near-zero mass inertial treated as a massless frame")
-        dropped = 0
-        for kind in ("visual", "collision"):
-            for index, shape in enumerate(link.findall(kind)):
-                mesh = shape.find("geometry/mesh")
-                if mesh is None:
-                    continue
-                resolved = resolve_mesh_path(mesh.get("filename", ""), urdf_dir)
-                if resolved is not None:
-                    meshes[f"{name}/{kind}/{index}"] = str(resolved)
-                link.remove(shape)
-                dropped += 1
-        if dropped:
-            notes.append(f"link '{name}': dropped {dropped} mesh shape(s) (no physics in fixed-base dynamics)")
+        _drop_meshes(link, name, urdf_dir, notes, meshes)
     if not link_names:
         raise RobotError(f"{where}: no <link> elements")
+    return link_names, inertials
 
+
+def _drop_meshes(link: ET.Element, name: str, urdf_dir: Path, notes: list[str], meshes: dict[str, str]) -> None:
+    """Remove the link's mesh shapes (visual and collision) from the physics URDF.
+
+    Meshes carry no physics here (inertia comes from <inertial> only, contacts are off), and an
+    unresolvable ``package://`` path would stop an engine from loading the file. Those found are
+    kept in ``meshes`` for rendering, under '<link>/<visual|collision>/<index among that kind>'.
+    """
+    dropped = 0
+    for kind in ("visual", "collision"):
+        for index, shape in enumerate(link.findall(kind)):
+            mesh = shape.find("geometry/mesh")
+            if mesh is None:
+                continue
+            resolved = resolve_mesh_path(mesh.get("filename", ""), urdf_dir)
+            if resolved is not None:
+                meshes[f"{name}/{kind}/{index}"] = str(resolved)
+            link.remove(shape)
+            dropped += 1
+    if dropped:
+        notes.append(f"link '{name}': dropped {dropped} mesh shape(s) (no physics in fixed-base dynamics)")
+
+
+def _parse_joints(root: ET.Element, where: str, link_names: list[str], notes: list[str]) -> list[UrdfJoint]:
+    """Every <joint>, in document order, checked to form a tree over ``link_names`` (each link the
+    child of at most one joint); the root itself is found by :func:`_find_root`."""
     joints: list[UrdfJoint] = []
+    names: set[str] = set()
     children: set[str] = set()
     for je in root.findall("joint"):
-        name = je.get("name")
-        jtype = je.get("type")
-        if not name:
-            raise RobotError(f"{where}: a <joint> has no name")
-        if any(j.name == name for j in joints):
-            raise RobotError(f"{where}: joint '{name}' is defined twice")
-        if jtype in ("floating", "planar"):
-            raise RobotError(f"{where}: joint '{name}' is {jtype}; only fixed-base robots are supported so far")
-        if jtype not in (*MOVABLE_JOINT_TYPES, "fixed"):
-            raise RobotError(f"{where}: joint '{name}' has unknown type {jtype!r}")
-        if je.find("mimic") is not None:
-            raise RobotError(f"{where}: joint '{name}' uses <mimic>, which the backends cannot express alike")
-        parent = je.find("parent")
-        child = je.find("child")
-        parent_name = parent.get("link") if parent is not None else None
-        child_name = child.get("link") if child is not None else None
-        for role, lname in (("parent", parent_name), ("child", child_name)):
-            if lname not in link_names:
-                raise RobotError(f"{where}: joint '{name}' {role} link {lname!r} is not defined")
-        if child_name in children:
-            raise RobotError(f"{where}: link '{child_name}' is the child of two joints")
-        children.add(child_name)
-        if jtype in MOVABLE_JOINT_TYPES:
-            axis = _floats(
-                je.find("axis").get("xyz") if je.find("axis") is not None else None,
-                3,
-                0.0,
-                f"{where}: joint '{name}' axis",
-            )
-            axis_elem = je.find("axis")
-            if axis_elem is not None:
-                norm = float(np.linalg.norm(axis))
-                if norm < 1e-9:
-                    raise RobotError(f"{where}: joint '{name}' has a zero axis")
-                # PyBullet uses a non-unit axis as given (scaling the joint); MuJoCo and
-                # Pinocchio normalise it. Normalise once, here.
-                axis_elem.set("xyz", " ".join(repr(float(c) / norm) for c in axis))
-        limit = je.find("limit")
-        lower = _attr_float(limit, "lower", 0.0, f"{where}: joint '{name}' limit")
-        upper = _attr_float(limit, "upper", 0.0, f"{where}: joint '{name}' limit")
-        effort = _attr_float(limit, "effort", 0.0, f"{where}: joint '{name}' limit")
-        velocity = _attr_float(limit, "velocity", 0.0, f"{where}: joint '{name}' limit")
-        dyn = je.find("dynamics")
-        damping = _attr_float(dyn, "damping", 0.0, f"{where}: joint '{name}' dynamics")
-        friction = _attr_float(dyn, "friction", 0.0, f"{where}: joint '{name}' dynamics")
-        if damping < 0 or friction < 0:
-            raise RobotError(f"{where}: joint '{name}' has negative damping or friction")
-        if jtype in ("revolute", "prismatic"):
-            if limit is None and jtype == "revolute":
-                raise RobotError(f"{where}: revolute joint '{name}' has no <limit>")
-            if lower > upper:
-                raise RobotError(f"{where}: joint '{name}' has lower limit {lower:g} above upper limit {upper:g}")
-            if lower == upper:
-                # Exporters write lower=upper (often 0 0) for "no limit given". Locking the joint
-                # would silently change the robot; treat it as unlimited and say so.
-                notes.append(f"joint '{name}': equal lower and upper limits ({lower:g}); treated as unlimited")
-                lower, upper = -math.inf, math.inf
-                if jtype == "revolute":
-                    # An unlimited revolute joint is a continuous joint in every engine.
-                    je.set("type", "continuous")
-                    jtype = "continuous"
-        elif jtype == "continuous":
-            lower, upper = -math.inf, math.inf
-        if limit is not None and not math.isfinite(lower):
-            # PyBullet reads lower = upper = 0 on a continuous joint as a joint locked at 0.
-            limit.attrib.pop("lower", None)
-            limit.attrib.pop("upper", None)
-        effort_limit = effort if effort > 0 else math.inf
-        joints.append(
-            UrdfJoint(
-                name,
-                jtype,
-                parent_name,
-                child_name,
-                lower,
-                upper,
-                effort_limit,
-                velocity,
-                damping,
-                friction,
-            )
-        )
+        joint = _parse_joint(je, where, link_names, names, children, notes)
+        names.add(joint.name)
+        children.add(joint.child)
+        joints.append(joint)
+    return joints
 
+
+def _parse_joint(
+    je: ET.Element, where: str, link_names: list[str], seen: set[str], children: set[str], notes: list[str]
+) -> UrdfJoint:
+    """One <joint>: validated, with its axis normalised and its limits sanitised in place.
+
+    ``seen``: the names of the joints before it; ``children``: the links that are already a child.
+    """
+    name = je.get("name")
+    jtype = je.get("type")
+    if not name:
+        raise RobotError(f"{where}: a <joint> has no name")
+    what = f"{where}: joint '{name}'"
+    if name in seen:
+        raise RobotError(f"{what} is defined twice")
+    if jtype in ("floating", "planar"):
+        raise RobotError(f"{what} is {jtype}; only fixed-base robots are supported so far")
+    if jtype not in (*MOVABLE_JOINT_TYPES, "fixed"):
+        raise RobotError(f"{what} has unknown type {jtype!r}")
+    if je.find("mimic") is not None:
+        raise RobotError(f"{what} uses <mimic>, which the backends cannot express alike")
+    parent_name, child_name = _joint_links(je, where, name, link_names, children)
+    if jtype in MOVABLE_JOINT_TYPES:
+        _normalise_axis(je, what)
+    limit = je.find("limit")
+    lower = _attr_float(limit, "lower", 0.0, f"{what} limit")
+    upper = _attr_float(limit, "upper", 0.0, f"{what} limit")
+    effort = _attr_float(limit, "effort", 0.0, f"{what} limit")
+    velocity = _attr_float(limit, "velocity", 0.0, f"{what} limit")
+    damping, friction = _joint_dynamics(je, what)
+    jtype, lower, upper = _joint_range(je, jtype, lower, upper, where, name, notes)
+    effort_limit = effort if effort > 0 else math.inf
+    return UrdfJoint(
+        name,
+        jtype,
+        parent_name,
+        child_name,
+        lower,
+        upper,
+        effort_limit,
+        velocity,
+        damping,
+        friction,
+    )
+
+
+def _joint_links(je: ET.Element, where: str, name: str, link_names: list[str], children: set[str]) -> tuple[str, str]:
+    """The joint's (parent, child) link names: both defined, the child no other joint's child."""
+    parent = je.find("parent")
+    child = je.find("child")
+    parent_name = parent.get("link") if parent is not None else None
+    child_name = child.get("link") if child is not None else None
+    for role, lname in (("parent", parent_name), ("child", child_name)):
+        if lname not in link_names:
+            raise RobotError(f"{where}: joint '{name}' {role} link {lname!r} is not defined")
+    if child_name in children:
+        raise RobotError(f"{where}: link '{child_name}' is the child of two joints")
+    return parent_name, child_name
+
+
+def _normalise_axis(je: ET.Element, what: str) -> None:
+    """Check a movable joint's <axis xyz> and rewrite it as a unit vector (no <axis>: left as is)."""
+    axis_elem = je.find("axis")
+    axis = _floats(axis_elem.get("xyz") if axis_elem is not None else None, 3, 0.0, f"{what} axis")
+    if axis_elem is not None:
+        norm = float(np.linalg.norm(axis))
+        if norm < 1e-9:
+            raise RobotError(f"{what} has a zero axis")
+        # PyBullet uses a non-unit axis as given (scaling the joint); MuJoCo and
+        # Pinocchio normalise it. Normalise once, here.
+        axis_elem.set("xyz", " ".join(repr(float(c) / norm) for c in axis))
+
+
+def _joint_dynamics(je: ET.Element, what: str) -> tuple[float, float]:
+    """(damping, friction) from <dynamics>, both non-negative; 0 when not given."""
+    dyn = je.find("dynamics")
+    damping = _attr_float(dyn, "damping", 0.0, f"{what} dynamics")
+    friction = _attr_float(dyn, "friction", 0.0, f"{what} dynamics")
+    if damping < 0 or friction < 0:
+        raise RobotError(f"{what} has negative damping or friction")
+    return damping, friction
+
+
+def _joint_range(
+    je: ET.Element, jtype: str, lower: float, upper: float, where: str, name: str, notes: list[str]
+) -> tuple[str, float, float]:
+    """(type, lower, upper) after the exporters' quirks; rewrites the joint element to match."""
+    limit = je.find("limit")
+    if jtype in ("revolute", "prismatic"):
+        if limit is None and jtype == "revolute":
+            raise RobotError(f"{where}: revolute joint '{name}' has no <limit>")
+        if lower > upper:
+            raise RobotError(f"{where}: joint '{name}' has lower limit {lower:g} above upper limit {upper:g}")
+        if lower == upper:
+            # Exporters write lower=upper (often 0 0) for "no limit given". Locking the joint
+            # would silently change the robot; treat it as unlimited and say so.
+            notes.append(f"joint '{name}': equal lower and upper limits ({lower:g}); treated as unlimited")
+            lower, upper = -math.inf, math.inf
+            if jtype == "revolute":
+                # An unlimited revolute joint is a continuous joint in every engine.
+                je.set("type", "continuous")
+                jtype = "continuous"
+    elif jtype == "continuous":
+        lower, upper = -math.inf, math.inf
+    if limit is not None and not math.isfinite(lower):
+        # PyBullet reads lower = upper = 0 on a continuous joint as a joint locked at 0.
+        limit.attrib.pop("lower", None)
+        limit.attrib.pop("upper", None)
+    return jtype, lower, upper
+
+
+def _find_root(link_names: list[str], joints: list[UrdfJoint], where: str) -> str:
+    """The one link that is no joint's child: a fixed-base robot is a single tree."""
+    children = {j.child for j in joints}
     roots = [n for n in link_names if n not in children]
     if len(roots) != 1:
         raise RobotError(f"{where}: expected one root link, found {len(roots)}: {', '.join(roots[:5])}")
-    if not any(j.type in MOVABLE_JOINT_TYPES for j in joints):
-        raise RobotError(f"{where}: no movable joints")
+    return roots[0]
 
+
+def _drop_engine_tags(root: ET.Element) -> None:
+    """Remove <gazebo> and <transmission>: simulator- and ROS-specific, read by no backend alike."""
     for tag in ("gazebo", "transmission"):
         for elem in root.findall(tag):
             root.remove(elem)
-    physics = ET.tostring(root, encoding="unicode")
-    return UrdfModel(
-        root.get("name") or "robot",
-        path,
-        tuple(joints),
-        tuple(inertials),
-        roots[0],
-        physics,
-        meshes,
-        tuple(notes),
-    )
 
 
 def load_urdf(path: str | Path) -> UrdfModel:

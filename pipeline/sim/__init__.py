@@ -27,13 +27,22 @@ def simulator_class(backend: str) -> type[Simulator]:
     raise ValueError(f"unknown backend {backend!r}; choose from {', '.join((*BACKENDS, 'proxy'))}")
 
 
-def make_simulator(backend: str, robot, num_envs: int, profile=None) -> Simulator:
-    """Build a backend by name ('proxy' takes a RealityProfile, nominal by default)."""
+def make_simulator(backend: str, robot, num_envs: int, profile=None, threads: int = 0) -> Simulator:
+    """Build a backend by name.
+
+    ``profile``: the proxy's RealityProfile (nominal by default), which it applies whole -- its
+    physics and proxy terms; the loop terms go to the task environment. Other backends take none.
+    ``threads``: MuJoCo's batch thread pool (0: all cores; results are bit-identical at any count).
+    """
     cls = simulator_class(backend)
     if backend == "proxy":
         from randomization.profiles import PROFILES
 
         return cls(robot, num_envs, profile or PROFILES["nominal"])
+    if profile is not None:
+        raise ValueError(f"the {backend} backend takes no reality profile (only 'proxy' does)")
+    if backend == "mujoco":
+        return cls(robot, num_envs, nthread=threads)
     return cls(robot, num_envs)
 
 

@@ -7,9 +7,9 @@ import mujoco.batch
 import numpy as np
 
 from pipeline.sim.base import JointState, Simulator
+from pipeline.sim.mjcf import build_model
 from randomization import ParamBatch
 from robots import Robot
-from robots.mjcf import build_model
 
 
 class MujocoSimulator(Simulator):

@@ -1,13 +1,12 @@
 """Pinocchio backend: forward dynamics with ``pin.aba``, configurations integrated with ``pin.integrate``.
 
-This is the rigid-body core of the reality proxy. Traps handled here:
-- a URDF continuous joint has nq = 2 (cos, sin) and nv = 1 in Pinocchio, so canonical angles are
-  converted at the boundary and unwrapped against the previous angle;
+This is the rigid-body core of the reality proxy. The per-environment models and the canonical <->
+Pinocchio conversions (continuous joints are (cos, sin) pairs in q) come from
+``reference.PinocchioModel``, the one model builder, shared with the parity reference. Traps
+handled here:
 - ``aba`` uses ``model.armature`` but not ``model.damping`` or ``model.friction``: viscous damping and
   Coulomb friction are applied here as joint torques;
-- inertias are perturbed on per-environment model copies, recomposed from the URDF's per-link
-  inertials (Pinocchio merges fixed-jointed links into their joint's body, so a link's own
-  parameters must be re-added, not scaled in the merged body).
+- inertias are perturbed on per-environment model copies (``PinocchioModel.compose``), never in place.
 """
 
 from __future__ import annotations
@@ -15,40 +14,31 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from pipeline.sim.base import JointState, Simulator, wrap_to_pi
+from pipeline.sim.base import JointState, Simulator
+from pipeline.sim.reference import PinocchioModel, build_pinocchio_model
 from randomization import ParamBatch
-from robots import Robot, RobotError
+from robots import Robot
 
-
-def build_pinocchio_model(robot: Robot) -> pin.Model:
-    try:
-        return pin.buildModelFromXML(robot.urdf.physics_urdf)
-    except (RuntimeError, ValueError) as exc:
-        raise RobotError(f"{robot.name}: Pinocchio cannot load the URDF ({str(exc).splitlines()[0]})") from None
+__all__ = ["PinocchioSimulator", "build_pinocchio_model"]
 
 
 class PinocchioSimulator(Simulator):
     name = "pinocchio"
 
-    refine: int = 1
-    """Internal steps per physics step of the command semantics (the proxy integrates finer)."""
-
-    def __init__(self, robot: Robot, num_envs: int):
+    def __init__(self, robot: Robot, num_envs: int, timestep_divisor: int = 1):
+        """``timestep_divisor``: internal integration steps per physics step of the command
+        semantics (robot.timestep_s); the proxy integrates finer."""
         super().__init__(robot, num_envs)
+        self.refine = timestep_divisor
+        """Internal steps per physics step (``timestep_divisor``)."""
         self.dt = robot.timestep_s / self.refine
         self._pd = robot.actuator_kind == "pd"
-        self.model = build_pinocchio_model(robot)
+        self._layout = PinocchioModel(robot)
+        self.model = self._layout.model
         m = self.model
-        ids = [m.getJointId(n) for n in robot.joint_names]
-        self._q_idx = np.array([m.idx_qs[i] for i in ids])
-        self._v_idx = np.array([m.idx_vs[i] for i in ids])
-        self._continuous = np.array([m.nqs[i] == 2 for i in ids])
-        self._joint_ids = ids
-        # Each massive moving link: the joint it rides on and its placement in that joint's frame.
-        self._link_frames = []
-        for name in robot.link_names:
-            frame = m.frames[m.getFrameId(name, pin.FrameType.BODY)]
-            self._link_frames.append((frame.parentJoint, frame.placement))
+        self._v_idx = self._layout.v_idx
+        self._link_frames = self._layout.link_frames
+        """Per massive link: (the joint it rides on, its placement in that joint's frame)."""
         self._models = [m.copy() for _ in range(num_envs)]
         self._implicit = [m.copy() for _ in range(num_envs)]
         """Per env: the model with armature + h * damping, for the implicit-damping solve."""
@@ -63,49 +53,31 @@ class PinocchioSimulator(Simulator):
             np.zeros((num_envs, nv)),
         )
         self._angle = np.tile(np.array(robot.default_pose), (num_envs, 1))
-        self._q = np.stack([self._to_pin_q(self._angle[i]) for i in range(num_envs)])
+        self._q = np.stack([self._layout.to_pin_q(self._angle[i]) for i in range(num_envs)])
         self._v = np.zeros((num_envs, m.nv))
-        self._apply_params(self.params, np.arange(num_envs))
-
-    # --- canonical <-> Pinocchio configuration
-
-    def _to_pin_q(self, joint_pos: np.ndarray) -> np.ndarray:
-        q = pin.neutral(self.model)
-        for k, (iq, cont) in enumerate(zip(self._q_idx, self._continuous, strict=True)):
-            if cont:
-                q[iq], q[iq + 1] = np.cos(joint_pos[k]), np.sin(joint_pos[k])
-            else:
-                q[iq] = joint_pos[k]
-        return q
-
-    def _from_pin_q(self, q: np.ndarray, previous: np.ndarray) -> np.ndarray:
-        out = q[self._q_idx].copy()
-        c = self._continuous
-        if c.any():
-            angle = np.arctan2(q[self._q_idx[c] + 1], q[self._q_idx[c]])
-            out[c] = previous[c] + wrap_to_pi(angle - previous[c])
-        return out
-
-    def _to_pin_v(self, joint_vel: np.ndarray) -> np.ndarray:
-        v = np.zeros(self.model.nv)
-        v[self._v_idx] = joint_vel
-        return v
+        # This class's own mapping, not an override: a subclass applies its parameters once its
+        # own attributes exist.
+        PinocchioSimulator._apply_params(self, self.params, np.arange(num_envs))
 
     # --- interface
 
     def reset(self, state: JointState, env_ids: np.ndarray | None = None) -> None:
+        """Set the canonical joint state of ``env_ids`` (all by default); subclasses that hold
+        per-environment state of their own (the proxy's motor lag) clear it here."""
         ids = self._ids(env_ids)
         self._check_state(state, len(ids))
         for k, i in enumerate(ids):
             self._angle[i] = state.joint_pos[k]
-            self._q[i] = self._to_pin_q(state.joint_pos[k])
-            self._v[i] = self._to_pin_v(state.joint_vel[k])
+            self._q[i] = self._layout.to_pin_q(state.joint_pos[k])
+            self._v[i] = self._layout.to_pin_v(state.joint_vel[k])
 
     # The inner loop works in Pinocchio's velocity order ("v-order", length nv): per-environment
     # gains, limits, damping and friction are laid out there by _apply_params, so a physics step
     # is a handful of vector operations and one or two aba calls.
 
-    def _coulomb_friction(self, i: int, q: np.ndarray, v: np.ndarray, a_free: np.ndarray, dt: float):
+    def _coulomb_friction(
+        self, i: int, q: np.ndarray, v: np.ndarray, a_free: np.ndarray, dt: float
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Coulomb friction torque (v-order) resolved on the next step's velocity, and M^-1.
 
         The friction torques are those that stop each joint within this step where they can,
@@ -141,16 +113,20 @@ class PinocchioSimulator(Simulator):
         return tau, minv
 
     def _friction_bound(self, i: int, v: np.ndarray) -> np.ndarray:
-        """Friction level per dof, v-order (the proxy raises it at rest for stiction)."""
+        """Coulomb friction level (v-order, N·m or N) of env i at v-order velocity ``v``: the bound of
+        the friction torque resolved in ``_coulomb_friction`` (the proxy raises it at rest for stiction)."""
         return self._friction_v[i]
 
     def _actuator(self, i: int, command_v: np.ndarray, pos_v: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
-        """Joint torque (v-order) at one physics step: the law of ``base.actuator_torque``, with
-        zero gains and torque on unactuated dofs."""
+        """Joint torque (v-order) of env i at one internal step of length ``dt``, for the v-order
+        command (torque or PD target), positions and velocities: the law of ``base.actuator_torque``,
+        with zero gains and torque on unactuated dofs (the proxy adds speed limits and motor lag)."""
         raw = self._kp_v[i] * (command_v - pos_v) - self._kd_v[i] * v if self._pd else command_v
         return np.minimum(np.maximum(raw, -self._limit_v[i]), self._limit_v[i])
 
-    def _acceleration(self, i: int, q, v, tau: np.ndarray, dt: float, implicit: bool) -> np.ndarray:
+    def _acceleration(
+        self, i: int, q: np.ndarray, v: np.ndarray, tau: np.ndarray, dt: float, implicit: bool
+    ) -> np.ndarray:
         """Acceleration (v-order) of env i under joint torque tau with damping and friction; with
         ``implicit``, damping is integrated implicitly as MuJoCo's Euler (eulerdamp) does:
         (M + h D) a = total force, obtained from aba by adding h D to the armature."""
@@ -193,13 +169,16 @@ class PinocchioSimulator(Simulator):
         self._check_state(state, self.num_envs)
         out = np.empty_like(state.joint_pos)
         for i in range(self.num_envs):
-            q = self._to_pin_q(state.joint_pos[i])
-            v = self._to_pin_v(state.joint_vel[i])
-            a = self._acceleration(i, q, v, self._to_pin_v(joint_torque[i]), self.dt, implicit=False)
+            q = self._layout.to_pin_q(state.joint_pos[i])
+            v = self._layout.to_pin_v(state.joint_vel[i])
+            a = self._acceleration(i, q, v, self._layout.to_pin_v(joint_torque[i]), self.dt, implicit=False)
             out[i] = a[self._v_idx]
         return out
 
     def _apply_params(self, params: ParamBatch, env_ids: np.ndarray) -> None:
+        """Rebuild the models of ``env_ids`` from the nominal one at the resolved ``params`` (row k
+        for ``env_ids[k]``) and lay out their damping, friction, gains and limits in v-order;
+        never compounding. A subclass extends the models after calling this."""
         r = self.robot
         mass, com, inertia = (
             params.link_mass_kg(r),
@@ -212,13 +191,7 @@ class PinocchioSimulator(Simulator):
             params.joint_armature(r),
         )
         for k, i in enumerate(env_ids):
-            model = self.model.copy()
-            composed = {jid: pin.Inertia.Zero() for jid, _ in self._link_frames}
-            for li, (jid, placement) in enumerate(self._link_frames):
-                composed[jid] = composed[jid] + placement.act(pin.Inertia(mass[k, li], com[k, li], inertia[k, li]))
-            for jid, value in composed.items():
-                model.inertias[jid] = value
-            model.armature[self._v_idx] = armature[k]
+            model = self._layout.compose(mass[k], com[k], inertia[k], armature[k])
             self._models[i] = model
             self._datas[i] = model.createData()
             implicit = model.copy()
@@ -238,18 +211,13 @@ class PinocchioSimulator(Simulator):
     ) -> np.ndarray:
         """Joint torques (J,) that produce joint_acc at the state, with this env's damping and
         (sliding) Coulomb friction: rnea + D v + F sign(v). Canonical order."""
-        model, data = self._models[env], self._datas[env]
-        q, v, a = self._to_pin_q(joint_pos), self._to_pin_v(joint_vel), self._to_pin_v(joint_acc)
-        tau = pin.rnea(model, data, q, v, a)[self._v_idx]
+        tau = self._layout.rnea(self._models[env], self._datas[env], joint_pos, joint_vel, joint_acc)
         vi = self._v_idx
         return tau + self._damping_v[env, vi] * joint_vel + self._friction_v[env, vi] * np.sign(joint_vel)
 
     def joint_inertia(self, joint_pos: np.ndarray, env: int = 0) -> np.ndarray:
         """Joint-space inertia matrix (J, J) at a canonical position (armature included)."""
-        model, data = self._models[env], self._datas[env]
-        mass = pin.crba(model, data, self._to_pin_q(joint_pos))
-        mass = np.triu(mass) + np.triu(mass, 1).T  # Pinocchio fills the upper triangle only
-        return mass[np.ix_(self._v_idx, self._v_idx)]
+        return self._layout.joint_inertia(self._models[env], self._datas[env], joint_pos)
 
     def engine_model(self, env: int) -> pin.Model:
         return self._models[env]

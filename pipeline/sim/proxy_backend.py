@@ -1,7 +1,11 @@
 """The reality proxy: Pinocchio rigid-body dynamics driven through a reality profile.
 
-On top of the Pinocchio backend (whose physical parameters the profile sets through the same
-ParamBatch as everywhere), the proxy adds what no training simulator here models:
+The proxy takes the whole profile and applies two of its three groups itself, so a proxy is
+never built with half a profile:
+- the physics terms (``PhysicsTerms``: inertial errors, friction, damping, armature, PD gain and
+  torque-limit errors) compose onto whatever parameters it is given (``set_params``, relative to
+  the training simulator's nominal, as everywhere), and onto nominal at construction;
+- the proxy terms (``ProxyTerms``), what no training simulator here models:
 - an unmodelled payload: a point mass composed into the payload link's inertia;
 - stiction: a joint at rest holds up to stiction_ratio x its Coulomb friction (sliding friction
   stays the plain level), resolved by the same stop-within-a-step rule, so it never chatters;
@@ -9,8 +13,9 @@ ParamBatch as everywhere), the proxy adds what no training simulator here models
   velocity limit;
 - first-order motor lag between the commanded and the applied torque;
 - its own integration timestep (robot timestep / timestep_divisor), PD computed at that rate.
-Latency, control-period jitter and sensor noise, bias and quantisation act on the command and
-observation streams, in the task environment (they are properties of the loop, not of physics).
+The loop terms (latency, control-period jitter, sensor noise, bias and quantisation) act on the
+command and observation streams, in the task environment (they are properties of the loop, not of
+physics): pass ``profile.loop`` to it.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
+from pipeline.sim.base import JointState
 from pipeline.sim.pinocchio_backend import PinocchioSimulator
 from randomization import ParamBatch
 from randomization.profiles import RealityProfile
@@ -31,31 +37,42 @@ class ProxySimulator(PinocchioSimulator):
     name = "proxy"
 
     def __init__(self, robot: Robot, num_envs: int, profile: RealityProfile):
-        self.profile = profile.validate()
-        self.refine = profile.timestep_divisor
-        link = profile.payload_link or robot.link_names[-1]
+        profile = profile.validate()
+        super().__init__(robot, num_envs, timestep_divisor=profile.proxy.timestep_divisor)
+        self.profile = profile
+        link = profile.proxy.payload_link or robot.link_names[-1]
         if link not in robot.link_names:
             raise RobotError(f"profile {profile.name}: payload_link '{link}' is not a massive link of '{robot.name}'")
         self._payload_link = robot.link_names.index(link)
         velocity = np.array([j.velocity_limit for j in robot.joints])[robot.actuated_index]
         # A URDF without velocity limits (0) gets no torque-speed limit.
-        self._knee_speed = np.where(velocity > 0, profile.torque_speed_limit * velocity, np.inf)
-        if profile.torque_speed_limit == 0:
+        self._knee_speed = np.where(velocity > 0, profile.proxy.torque_speed_limit * velocity, np.inf)
+        if profile.proxy.torque_speed_limit == 0:
             self._knee_speed[:] = np.inf
-        super().__init__(robot, num_envs)
         self._speed_limited = bool(np.isfinite(self._knee_speed).any())
         self._knee_speed_v = np.full(self.model.nv, np.inf)
         self._knee_speed_v[self._v_idx[robot.actuated_index]] = self._knee_speed
         self._motor = np.zeros((num_envs, self.model.nv))
         """Applied torque per dof (v-order), lagging the commanded one."""
+        # The parent applied plain nominal parameters; now the profile's world: its physics terms
+        # on nominal, and the payload.
+        self.set_params(ParamBatch.nominal(robot, num_envs))
 
-    def reset(self, state, env_ids=None) -> None:
+    def reset(self, state: JointState, env_ids: np.ndarray | None = None) -> None:
+        """Set the joint state of ``env_ids`` and clear their motor lag (applied torque 0)."""
         super().reset(state, env_ids)
         self._motor[self._ids(env_ids)] = 0.0
 
+    def set_params(self, params: ParamBatch, env_ids: np.ndarray | None = None) -> None:
+        """Apply ``params`` (relative to nominal) with the profile's physics terms on top; ``self.params``
+        then holds the parameters in effect, which is what the environment's observers read."""
+        super().set_params(self.profile.physics.compose(params), env_ids)
+
     def _apply_params(self, params: ParamBatch, env_ids: np.ndarray) -> None:
+        """The Pinocchio models at ``params``, plus the payload: a point mass of
+        payload_mass_fraction x the payload link's mass at its COM + payload_offset_m."""
         super()._apply_params(params, env_ids)
-        fraction = self.profile.payload_mass_fraction
+        fraction = self.profile.proxy.payload_mass_fraction
         if fraction == 0:
             return
         mass = params.link_mass_kg(self.robot)[:, self._payload_link]
@@ -63,22 +80,24 @@ class ProxySimulator(PinocchioSimulator):
         jid, placement = self._link_frames[self._payload_link]
         for k, i in enumerate(env_ids):
             point = pin.Inertia(
-                fraction * mass[k], com[k] + np.asarray(self.profile.payload_offset_m), np.zeros((3, 3))
+                fraction * mass[k], com[k] + np.asarray(self.profile.proxy.payload_offset_m), np.zeros((3, 3))
             )
             for model in (self._models[i], self._implicit[i]):
                 model.inertias[jid] = model.inertias[jid] + placement.act(point)
             self._datas[i] = self._models[i].createData()
 
     def _friction_bound(self, i: int, v: np.ndarray) -> np.ndarray:
+        """The friction level, x stiction_ratio on dofs at rest (|v| < REST_SPEED)."""
         at_rest = np.abs(v) < REST_SPEED
-        return np.where(at_rest, self.profile.stiction_ratio, 1.0) * self._friction_v[i]
+        return np.where(at_rest, self.profile.proxy.stiction_ratio, 1.0) * self._friction_v[i]
 
-    def _actuator(self, i, command_v, pos_v, v, dt):
+    def _actuator(self, i: int, command_v: np.ndarray, pos_v: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
+        """The Pinocchio actuator law, then the torque-speed limit and first-order motor lag."""
         torque = super()._actuator(i, command_v, pos_v, v, dt)
         if self._speed_limited:
             available = self._limit_v[i] * np.clip(1.0 - np.abs(v) / self._knee_speed_v, 0.0, 1.0)
             torque = np.minimum(np.maximum(torque, -available), available)
-        tc = self.profile.motor_time_constant_s
+        tc = self.profile.proxy.motor_time_constant_s
         if tc > 0:
             self._motor[i] += dt / (tc + dt) * (torque - self._motor[i])
             return self._motor[i].copy()

@@ -20,9 +20,8 @@ import json
 import os
 import shutil
 import time
-import tomllib
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -32,77 +31,95 @@ from tqdm import tqdm
 
 import robots
 from pipeline import metrics
-from pipeline.artifacts import StageError, atomic_output, write_manifest
-from pipeline.parity import parity_json, run_parity
-from pipeline.policy_io import ContractError, PolicyContract
+from pipeline.artifacts import (
+    SOURCE_DOMAIN,
+    TRAIN_CONFIG,
+    EvaluationSummary,
+    StageError,
+    action_column,
+    atomic_output,
+    experiment_name,
+    joint_position_column,
+    read_train_config,
+    write_evaluation,
+    write_manifest,
+)
+from pipeline.parallel import run_jobs
+from pipeline.policy_io import ContractError, Policy, PolicyContract, load_torchscript
 from pipeline.rollout import run_episodes, zero_action_policy
 from pipeline.sim import JointState, make_simulator
-from pipeline.tasks import make_task
+from pipeline.sim.parity import parity_json, run_parity
+from pipeline.tasks import Task, make_task
 from randomization import ParamError
 from randomization.distributions import DomainRandomization, resolve
-from randomization.profiles import PROFILES, ROBUSTNESS_GRID, RealityProfile
+from randomization.profiles import PROFILES, ROBUSTNESS_GRID, LoopTerms, RealityProfile
+from robots.tomlfile import read_toml
 
-SOURCE = "mujoco"
 TRAJECTORY_EPISODES = 3
 """Paired episodes per domain saved step by step, for overlays and recordings."""
 DEFAULT_TARGETS = ("mujoco-dr", "pybullet", *(f"proxy-{name}" for name in PROFILES))
+NO_RANDOMIZATION = resolve("none")
 
 
 @dataclass(frozen=True)
 class Domain:
+    """One world an evaluation runs in: a backend, what each episode draws, and a fixed profile."""
+
     name: str
     backend: str
     randomization: DomainRandomization
+    """Drawn per episode (the training DR for mujoco-dr; nothing elsewhere)."""
     profile: RealityProfile | None = None
+    """The proxy's world: its physics and proxy terms go to the backend, its loop terms to the environment."""
     parameter: str = ""
+    """For a robustness-sweep point: the profile key it pushes."""
     severity: float = float("nan")
 
-    def simulator(self, robot, n: int):
+    def simulator(self, robot: robots.Robot, n: int):
         return make_simulator(self.backend, robot, n, self.profile)
 
     @property
-    def quantization(self) -> float:
-        return self.profile.quantization if self.profile else 0.0
-
-    @property
-    def jitter(self) -> int:
-        return self.profile.jitter_substeps if self.profile else 0
+    def loop(self) -> LoopTerms:
+        return self.profile.loop if self.profile else LoopTerms()
 
 
-def load_policy(policy_dir: Path):
+@dataclass(frozen=True)
+class Plan:
+    """Everything an evaluation runs, checked before any episode: the policy, its robot and task, the domains."""
+
+    policy_dir: Path
+    contract: PolicyContract
+    robot: robots.Robot
+    task: Task
+    domains: list[Domain]
+    """The source first, then the targets."""
+    sweep: list[Domain]
+    """Robustness-sweep points."""
+    episodes: int
+    sweep_episodes: int
+    seed: int
+
+    def jobs(self) -> list[tuple[Domain, int]]:
+        return [(d, self.sweep_episodes if d.parameter else self.episodes) for d in self.domains + self.sweep]
+
+
+@dataclass
+class Results:
+    """What the episodes gave: one table row per episode, trajectories, one recorded action sequence."""
+
+    table: pd.DataFrame
+    trajectories: pd.DataFrame
+    recorded: tuple[JointState, np.ndarray] | None
+
+
+def load_policy(policy_dir: Path) -> tuple[Policy, PolicyContract]:
     """The TorchScript policy and its contract, or a ContractError naming what is wrong."""
     policy_dir = Path(policy_dir)
     contract = PolicyContract.load(policy_dir / "policy.json")
-    path = policy_dir / "policy.pt"
-    if not path.is_file():
-        raise ContractError(f"{path}: no such policy file")
-    try:
-        model = torch.jit.load(str(path), map_location="cpu")
-    except (RuntimeError, ValueError, OSError) as exc:
-        raise ContractError(
-            f"{path}: cannot load the TorchScript policy (truncated or not a policy: {str(exc).splitlines()[0][:120]})"
-        ) from None
-    model.eval()
-    try:
-        with torch.inference_mode():
-            out = model(torch.zeros(1, contract.obs_dim))
-    except RuntimeError as exc:
-        raise ContractError(
-            f"{path}: the policy does not take {contract.obs_dim} observations ({str(exc).splitlines()[0][:120]})"
-        ) from None
-    if tuple(out.shape) != (1, contract.num_actions):
-        raise ContractError(
-            f"{path}: the policy gives {tuple(out.shape)[1:]} actions, the contract {contract.num_actions}"
-        )
-
-    def act(obs: np.ndarray) -> np.ndarray:
-        with torch.inference_mode():
-            return model(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
-
-    return act, contract
+    return load_torchscript(policy_dir / "policy.pt", contract.obs_dim, contract.num_actions), contract
 
 
-def check_contract(contract: PolicyContract):
+def check_contract(contract: PolicyContract) -> tuple[robots.Robot, Task]:
     """The robot and task the contract names, refusing any mismatch by name."""
     try:
         robot = robots.load(contract.robot)
@@ -124,11 +141,13 @@ def check_contract(contract: PolicyContract):
 
 
 def training_randomization(policy_dir: Path) -> DomainRandomization:
-    path = Path(policy_dir) / "config.json"
-    if not path.is_file():
-        raise StageError(f"{path}: missing; the mujoco-dr target needs the training config")
-    config = json.loads(path.read_text())
-    return resolve(config["randomization"]["preset"], config["randomization"]["ranges"])
+    config = read_train_config(policy_dir, required=False)
+    if config is None:
+        raise StageError(f"{Path(policy_dir) / TRAIN_CONFIG}: missing; the mujoco-dr target needs the training config")
+    table = config.randomization
+    if "preset" in table:  # written before the config held resolved ranges
+        return resolve(table["preset"], table.get("ranges"))
+    return DomainRandomization.from_dict(table, where=f"{Path(policy_dir) / TRAIN_CONFIG}: randomization")
 
 
 def load_profiles(path: Path | None) -> dict[str, RealityProfile]:
@@ -136,12 +155,7 @@ def load_profiles(path: Path | None) -> dict[str, RealityProfile]:
     profiles = dict(PROFILES)
     if path is None:
         return profiles
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise ParamError(f"{path}: no such profiles file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ParamError(f"{path}: not valid TOML ({exc})") from None
+    data = read_toml(path, ParamError, missing="no such profiles file")
     unknown = set(data) - {"profile"}
     if unknown:
         raise ParamError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}; expected [[profile]] tables")
@@ -152,18 +166,16 @@ def load_profiles(path: Path | None) -> dict[str, RealityProfile]:
 
 
 def make_domains(targets, policy_dir: Path, profiles: dict[str, RealityProfile]) -> list[Domain]:
-    none = resolve("none")
-    domains = [Domain(SOURCE, "mujoco", none)]
+    domains = [Domain(SOURCE_DOMAIN, "mujoco", NO_RANDOMIZATION)]
     for target in targets:
-        if target == SOURCE:
+        if target == SOURCE_DOMAIN:
             continue
         if target == "mujoco-dr":
             domains.append(Domain(target, "mujoco", training_randomization(policy_dir)))
         elif target == "pybullet":
-            domains.append(Domain(target, "pybullet", none))
+            domains.append(Domain(target, "pybullet", NO_RANDOMIZATION))
         elif target.startswith("proxy-") and target[len("proxy-") :] in profiles:
-            profile = profiles[target[len("proxy-") :]]
-            domains.append(Domain(target, "proxy", profile.randomization(), profile))
+            domains.append(Domain(target, "proxy", NO_RANDOMIZATION, profiles[target[len("proxy-") :]]))
         else:
             choices = ["mujoco-dr", "pybullet", *(f"proxy-{p}" for p in profiles)]
             raise StageError(f"unknown target {target!r}; choose from {', '.join(choices)}")
@@ -176,46 +188,50 @@ def sweep_domains() -> list[Domain]:
     for parameter, severities in ROBUSTNESS_GRID.items():
         for severity in severities:
             profile = dataclasses.replace(nominal.with_value(parameter, severity), name=f"{parameter}={severity:g}")
-            out.append(
-                Domain(f"sweep-{parameter}", "proxy", profile.randomization(), profile, parameter, float(severity))
-            )
+            out.append(Domain(f"sweep-{parameter}", "proxy", NO_RANDOMIZATION, profile, parameter, float(severity)))
     return out
 
 
-def replay_rms(task, robot, contract, start: JointState, actions: np.ndarray, backend: str, profile=None) -> float:
-    """Open-loop replay of one recorded action sequence in MuJoCo and in ``backend``: RMS joint
-    position difference (rad or m)."""
-    trajectories = []
-    for name, prof in ((SOURCE, None), (backend, profile)):
-        sim = make_simulator(name, robot, 1, prof)
-        sim.reset(start)
-        traj = []
-        for action in actions:
-            sim.step(contract.command(action[None]))
-            traj.append(sim.state().joint_pos[0])
-        trajectories.append(np.array(traj))
-        sim.close()
-    return metrics.replay_error(*trajectories)
-
-
-_WORKER: dict = {}
-
-
-def _init_worker(policy_dir: str, set_threads: bool = True) -> None:
-    if set_threads:
-        torch.set_num_threads(1)  # one process per core: no thread oversubscription
-    policy, contract = load_policy(Path(policy_dir))
+def plan(
+    policy_dir: Path,
+    targets,
+    episodes: int,
+    seed: int,
+    sweeps: bool,
+    sweep_episodes: int,
+    profiles_file: Path | None,
+) -> Plan:
+    """Check the inputs (policy, contract, targets, profiles) and list the domains to run."""
+    policy_dir = Path(policy_dir)
+    if episodes < 1 or sweep_episodes < 1:
+        raise StageError("--episodes and --sweep-episodes must be at least 1")
+    _, contract = load_policy(policy_dir)
     robot, task = check_contract(contract)
-    _WORKER.update(policy=policy, robot=robot, task=task)
+    domains = make_domains(targets, policy_dir, load_profiles(profiles_file))
+    sweep = sweep_domains() if sweeps else []
+    return Plan(policy_dir, contract, robot, task, domains, sweep, episodes, sweep_episodes, seed)
 
 
-def _run_domain(domain: Domain, n: int, seed: int, record: bool) -> dict:
-    robot, task = _WORKER["robot"], _WORKER["task"]
+# --- running episodes (in this process or on a pool: each domain is seeded, so results do not
+# depend on where it ran)
+
+
+def _single_thread() -> None:
+    torch.set_num_threads(1)  # one process per core: no thread oversubscription
+
+
+@cache
+def _loaded(policy_dir: str) -> tuple[Policy, robots.Robot, Task]:
+    """The policy, robot and task, loaded once per process."""
+    policy, contract = load_policy(Path(policy_dir))
+    return (policy, *check_contract(contract))
+
+
+def _run_domain(policy_dir: str, domain: Domain, n: int, seed: int, record: bool) -> dict:
+    policy, robot, task = _loaded(policy_dir)
     sim = domain.simulator(robot, n)
     try:
-        return run_episodes(
-            task, sim, domain.randomization, seed, _WORKER["policy"], domain.quantization, domain.jitter, record=record
-        )
+        return run_episodes(task, sim, domain.randomization, seed, policy, domain.loop, record=record)
     finally:
         sim.close()
 
@@ -257,11 +273,69 @@ def _trajectory_rows(domain: Domain, results: dict, contract: PolicyContract, ep
             "reward": results["reward"][:length, episode],
         }
         for j, joint in enumerate(contract.joint_names):
-            frame[f"q/{joint}"] = results["joint_pos"][:length, episode, j]
+            frame[joint_position_column(joint)] = results["joint_pos"][:length, episode, j]
         for a, joint in enumerate(contract.actuated):
-            frame[f"a/{joint}"] = results["actions"][:length, episode, a]
+            frame[action_column(joint)] = results["actions"][:length, episode, a]
         frames.append(pd.DataFrame(frame))
     return pd.concat(frames, ignore_index=True)
+
+
+def _zero_action_returns(plan: Plan) -> dict[int, np.ndarray]:
+    """Per episode count: the zero-action policy's returns in the source (score 0 of each episode)."""
+    zero = {}
+    for n in {plan.episodes, plan.sweep_episodes}:
+        baseline = run_episodes(
+            plan.task,
+            make_simulator(SOURCE_DOMAIN, plan.robot, n),
+            NO_RANDOMIZATION,
+            plan.seed,
+            zero_action_policy(plan.contract.num_actions),
+        )
+        zero[n] = baseline["return"]
+    return zero
+
+
+def run(plan: Plan, workers: int | None = None, progress: bool = True) -> Results:
+    """Every domain's paired episodes: the episode table, the trajectories, one recorded episode."""
+    jobs = plan.jobs()
+    _loaded.cache_clear()  # a policy file rewritten at the same path since the last evaluation
+    bar = tqdm(total=sum(n for _, n in jobs), desc=f"evaluate {plan.contract.task}", unit="ep", disable=not progress)
+    zero = _zero_action_returns(plan)
+    max_return = float(plan.task.episode_steps)
+    frames, trajectories, recorded = [None] * len(jobs), [None] * len(plan.domains), None
+    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+    calls = [(str(plan.policy_dir), d, n, plan.seed, not d.parameter) for d, n in jobs]
+    for k, results in run_jobs(_run_domain, calls, workers, initializer=_single_thread):
+        domain, n = jobs[k]
+        if domain.name == SOURCE_DOMAIN:
+            recorded = (results["start"].take([0]), results["actions"][: results["length"][0], 0])
+        if k < len(plan.domains):
+            trajectories[k] = _trajectory_rows(domain, results, plan.contract, TRAJECTORY_EPISODES)
+        scores = metrics.normalised_score(results["return"], zero[n], max_return)
+        frames[k] = _episode_rows(domain, results, scores, plan.seed)
+        bar.set_postfix(done=domain.name if not domain.parameter else domain.profile.name)
+        bar.update(n)
+    bar.close()
+    return Results(pd.concat(frames, ignore_index=True), pd.concat(trajectories, ignore_index=True), recorded)
+
+
+# --- summarising
+
+
+def replay_rms(task, robot, contract, start: JointState, actions: np.ndarray, backend: str, profile=None) -> float:
+    """Open-loop replay of one recorded action sequence in MuJoCo and in ``backend``: RMS joint
+    position difference (rad or m)."""
+    trajectories = []
+    for name, prof in ((SOURCE_DOMAIN, None), (backend, profile)):
+        sim = make_simulator(name, robot, 1, prof)
+        sim.reset(start)
+        traj = []
+        for action in actions:
+            sim.step(contract.command(action[None]))
+            traj.append(sim.state().joint_pos[0])
+        trajectories.append(np.array(traj))
+        sim.close()
+    return metrics.replay_error(*trajectories)
 
 
 def _target_summary(source: pd.DataFrame, target: pd.DataFrame, rng) -> dict:
@@ -279,6 +353,76 @@ def _target_summary(source: pd.DataFrame, target: pd.DataFrame, rng) -> dict:
     }
 
 
+def _robustness(table: pd.DataFrame) -> dict:
+    curves = {}
+    for parameter, severities in ROBUSTNESS_GRID.items():
+        rows = table[table["domain"] == f"sweep-{parameter}"]
+        if rows.empty:
+            continue
+        means = [float(rows[rows["severity"] == s]["normalised_score"].mean()) for s in severities]
+        curves[parameter] = {
+            "severities": list(severities),
+            "mean_scores": means,
+            **metrics.robustness_summary(severities, means),
+        }
+    return curves
+
+
+def summarise(plan: Plan, results: Results, parity_passed: bool) -> EvaluationSummary:
+    """Per target: score and success with CIs, the gap and ratio with paired-bootstrap CIs; robustness
+    curves; open-loop replay errors."""
+    table = results.table
+    config = read_train_config(plan.policy_dir, required=False)
+    rng = np.random.default_rng(plan.seed)
+    source = table[table["domain"] == SOURCE_DOMAIN]
+    summary = {
+        "experiment": experiment_name(config.experiment_name if config else None, plan.contract.task),
+        "policy": str(plan.policy_dir),
+        "task": plan.contract.task,
+        "robot": plan.contract.robot,
+        "episodes": plan.episodes,
+        "seed": plan.seed,
+        "source": {
+            "domain": SOURCE_DOMAIN,
+            "mean_score": metrics.bootstrap_mean(source["normalised_score"].to_numpy(), rng).as_dict(),
+            "success": metrics.wilson_interval(int(source["success"].sum()), len(source)).as_dict(),
+        },
+        "targets": {d.name: _target_summary(source, table[table["domain"] == d.name], rng) for d in plan.domains[1:]},
+        "robustness": _robustness(table),
+        "replay_rms": {},
+    }
+    if results.recorded is not None:
+        start, actions = results.recorded
+        for backend, profile in (("pybullet", None), ("proxy", PROFILES["nominal"])):
+            summary["replay_rms"][backend] = replay_rms(
+                plan.task, plan.robot, plan.contract, start, actions, backend, profile
+            )
+    summary["parity_passed"] = parity_passed
+    return EvaluationSummary.from_dict(summary)
+
+
+def write(
+    plan: Plan, results: Results, summary: EvaluationSummary, parity: dict, out_dir: Path, wall_time_s: float
+) -> None:
+    """The evaluate folder, through a temporary folder renamed at the end."""
+    with atomic_output(out_dir) as tmp:
+        write_evaluation(tmp, summary, results.table, results.trajectories, parity)
+        if plan.robot.urdf.path is not None:
+            shutil.copyfile(plan.robot.urdf.path, tmp / "robot.urdf")
+        write_manifest(
+            tmp,
+            seeds={"evaluation": plan.seed},
+            config={
+                "targets": [d.name for d in plan.domains],
+                "episodes": plan.episodes,
+                "sweeps": bool(plan.sweep),
+                "sweep_episodes": plan.sweep_episodes,
+            },
+            inputs={"policy": str(plan.policy_dir)},
+            timings={"wall_time_s": round(wall_time_s, 2)},
+        )
+
+
 def evaluate(
     policy_dir: Path,
     out_dir: Path,
@@ -291,112 +435,15 @@ def evaluate(
     progress: bool = True,
     workers: int | None = None,
 ) -> dict:
-    policy_dir, out_dir = Path(policy_dir), Path(out_dir)
-    if episodes < 1 or sweep_episodes < 1:
-        raise StageError("--episodes and --sweep-episodes must be at least 1")
-    _, contract = load_policy(policy_dir)
-    robot, task = check_contract(contract)
-    domains = make_domains(targets, policy_dir, load_profiles(profiles_file))
-    sweep = sweep_domains() if sweeps else []
+    """Evaluate the policy in ``policy_dir`` in every target into ``out_dir``; returns summary.json's content."""
+    out_dir = Path(out_dir)
+    the_plan = plan(policy_dir, targets, episodes, seed, sweeps, sweep_episodes, profiles_file)
     if out_dir.exists():
         raise StageError(f"{out_dir} already exists; choose another --out or delete it")
-
     started = time.perf_counter()
-    total = episodes * len(domains) + sweep_episodes * len(sweep)
-    bar = tqdm(total=total, desc=f"evaluate {contract.task}", unit="ep", disable=not progress)
-    max_return = float(task.episode_steps)
-    zero = {}
-    for n in {episodes, sweep_episodes}:
-        baseline = run_episodes(
-            task, make_simulator(SOURCE, robot, n), resolve("none"), seed, zero_action_policy(contract.num_actions)
-        )
-        zero[n] = baseline["return"]
-
-    jobs = [(domain, sweep_episodes if domain.parameter else episodes) for domain in domains + sweep]
-    frames, recorded, trajectories = [None] * len(jobs), None, [None] * len(domains)
-    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
-
-    def collect(k: int, results: dict) -> None:
-        nonlocal recorded
-        domain, n = jobs[k]
-        if domain.name == SOURCE:
-            recorded = (results["start"].take([0]), results["actions"][: results["length"][0], 0])
-        if k < len(domains):
-            trajectories[k] = _trajectory_rows(domain, results, contract, TRAJECTORY_EPISODES)
-        scores = metrics.normalised_score(results["return"], zero[n], max_return)
-        frames[k] = _episode_rows(domain, results, scores, seed)
-        bar.set_postfix(done=domain.name if not domain.parameter else domain.profile.name)
-        bar.update(n)
-
-    # Domains are independent and each is seeded, so the table is the same for any worker count.
-    if workers == 1:  # in this process (also what a sweep cell, itself a worker, uses)
-        _init_worker(str(policy_dir), set_threads=False)
-        for k, (domain, n) in enumerate(jobs):
-            collect(k, _run_domain(domain, n, seed, not domain.parameter))
-    else:
-        with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(str(policy_dir),)) as pool:
-            futures = {pool.submit(_run_domain, d, n, seed, not d.parameter): k for k, (d, n) in enumerate(jobs)}
-            for future in as_completed(futures):
-                collect(futures[future], future.result())
-    bar.close()
-    table = pd.concat(frames, ignore_index=True)
-
-    rng = np.random.default_rng(seed)
-    source = table[table["domain"] == SOURCE]
-    config_path = policy_dir / "config.json"
-    experiment = json.loads(config_path.read_text())["experiment"]["name"] if config_path.is_file() else contract.task
-    summary = {
-        "experiment": experiment,
-        "policy": str(policy_dir),
-        "task": contract.task,
-        "robot": contract.robot,
-        "episodes": episodes,
-        "seed": seed,
-        "source": {
-            "domain": SOURCE,
-            "mean_score": metrics.bootstrap_mean(source["normalised_score"].to_numpy(), rng).as_dict(),
-            "success": metrics.wilson_interval(int(source["success"].sum()), len(source)).as_dict(),
-        },
-        "targets": {},
-        "robustness": {},
-        "replay_rms": {},
-    }
-    for domain in domains[1:]:
-        summary["targets"][domain.name] = _target_summary(source, table[table["domain"] == domain.name], rng)
-    for parameter, severities in ROBUSTNESS_GRID.items() if sweeps else ():
-        rows = table[table["domain"] == f"sweep-{parameter}"]
-        means = [float(rows[rows["severity"] == s]["normalised_score"].mean()) for s in severities]
-        summary["robustness"][parameter] = {
-            "severities": list(severities),
-            "mean_scores": means,
-            **metrics.robustness_summary(severities, means),
-        }
-    if recorded is not None:
-        start, actions = recorded
-        for backend, profile in (("pybullet", None), ("proxy", PROFILES["nominal"])):
-            summary["replay_rms"][backend] = replay_rms(task, robot, contract, start, actions, backend, profile)
-
+    results = run(the_plan, workers, progress)
     # The interface is proved before a gap is reported: the parity table travels with the numbers.
-    parity = parity_json(robot, run_parity(robot))
-    summary["parity_passed"] = parity["passed"]
-
-    with atomic_output(out_dir) as tmp:
-        table.to_parquet(tmp / "episodes.parquet")
-        pd.concat(trajectories, ignore_index=True).to_parquet(tmp / "trajectories.parquet")
-        (tmp / "parity.json").write_text(json.dumps(parity, indent=2))
-        if robot.urdf.path is not None:
-            shutil.copyfile(robot.urdf.path, tmp / "robot.urdf")
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
-        write_manifest(
-            tmp,
-            seeds={"evaluation": seed},
-            config={
-                "targets": [d.name for d in domains],
-                "episodes": episodes,
-                "sweeps": sweeps,
-                "sweep_episodes": sweep_episodes,
-            },
-            inputs={"policy": str(policy_dir)},
-            timings={"wall_time_s": round(time.perf_counter() - started, 2)},
-        )
-    return summary
+    parity = parity_json(the_plan.robot, run_parity(the_plan.robot))
+    summary = summarise(the_plan, results, parity["passed"])
+    write(the_plan, results, summary, parity, out_dir, time.perf_counter() - started)
+    return summary.to_file_dict()

@@ -17,7 +17,6 @@ runs single-threaded.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import shutil
 import traceback
@@ -28,8 +27,20 @@ import pandas as pd
 from tqdm import tqdm
 
 from pipeline import metrics
-from pipeline.artifacts import StageError, atomic_output, atomic_write_text
+from pipeline.artifacts import (
+    SOURCE_DOMAIN,
+    CellRecord,
+    StageError,
+    SweepSummary,
+    atomic_output,
+    read_cell,
+    read_episodes,
+    write_cell,
+    write_sweep_aggregate,
+)
 from pipeline.config import Config
+from pipeline.parallel import run_jobs
+from randomization.distributions import resolve
 
 EXECUTORS = ("process", "ray")
 
@@ -46,13 +57,10 @@ class Cell:
 
 def cell_config(config: Config, cell: Cell) -> Config:
     """The train config of one cell: the DR level (a preset, or a scale on the config's ranges) and seed."""
-    from randomization.distributions import resolve
-
     if isinstance(cell.level, str):
-        randomization = dataclasses.replace(config.randomization, preset=cell.level, ranges={})
+        randomization = resolve(cell.level)
     else:
-        scaled = resolve(config.randomization.preset, config.randomization.ranges).scaled(float(cell.level))
-        randomization = dataclasses.replace(config.randomization, preset="none", ranges=scaled.to_dict())
+        randomization = config.randomization.scaled(float(cell.level))
     train = config.train
     if config.sweep.iterations:
         train = dataclasses.replace(train, iterations=config.sweep.iterations)
@@ -60,7 +68,7 @@ def cell_config(config: Config, cell: Cell) -> Config:
     return dataclasses.replace(config, experiment=experiment, randomization=randomization, train=train)
 
 
-def run_cell(config: Config, cell: Cell, cell_dir: Path) -> dict:
+def run_cell(config: Config, cell: Cell, cell_dir: Path) -> CellRecord:
     """Train and evaluate one cell into ``cell_dir`` (atomically); a failure is recorded, not raised."""
     import torch
 
@@ -70,7 +78,7 @@ def run_cell(config: Config, cell: Cell, cell_dir: Path) -> dict:
     torch.set_num_threads(1)  # the same arithmetic on any executor: identical results
     cell_dir = Path(cell_dir)
     shutil.rmtree(cell_dir, ignore_errors=True)  # a failed or interrupted earlier try
-    record = {"cell": cell.name, "level": cell.level, "seed": cell.seed}
+    names = {"cell": cell.name, "level": cell.level, "seed": cell.seed}
     with atomic_output(cell_dir) as tmp:
         try:
             trained = train(cell_config(config, cell), tmp / "policy", progress=False)
@@ -85,19 +93,19 @@ def run_cell(config: Config, cell: Cell, cell_dir: Path) -> dict:
                 progress=False,
                 workers=1,
             )
-            record.update(status="ok", train=trained)
+            record = CellRecord.from_dict({**names, "status": "ok", "train": trained})
         except Exception as exc:  # noqa: BLE001 (a failed cell must not stop the sweep)
-            record.update(status="failed", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc())
-        (tmp / "cell.json").write_text(json.dumps(record, indent=2))
+            error = f"{type(exc).__name__}: {exc}"
+            record = CellRecord.from_dict(
+                {**names, "status": "failed", "error": error, "traceback": traceback.format_exc()}
+            )
+        write_cell(tmp, record)
     return record
 
 
-def _finished(cell_dir: Path) -> dict | None:
-    path = cell_dir / "cell.json"
-    if not path.is_file():
-        return None
-    record = json.loads(path.read_text())
-    return record if record.get("status") == "ok" else None
+def _finished(cell_dir: Path) -> CellRecord | None:
+    record = read_cell(cell_dir, required=False)
+    return record if record is not None and record.ok else None
 
 
 def _execute(
@@ -106,7 +114,7 @@ def _execute(
     todo = [c for c in cells if _finished(out / "cells" / c.name) is None]
     bar = tqdm(total=len(cells), initial=len(cells) - len(todo), desc="sweep cells", unit="cell", disable=not progress)
     for record in _records(config, todo, out, executor, address, workers):
-        bar.set_postfix(last=record["cell"], status=record["status"])
+        bar.set_postfix(last=record.cell, status=record.status)
         bar.update(1)
     bar.close()
 
@@ -125,16 +133,9 @@ def _records(config: Config, todo: list[Cell], out: Path, executor: str, address
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             yield ray.get(done[0])
-    elif workers == 1:
-        for c in todo:
-            yield run_cell(config, c, out / "cells" / c.name)
     else:
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        with ProcessPoolExecutor(workers) as pool:
-            futures = [pool.submit(run_cell, config, c, out / "cells" / c.name) for c in todo]
-            for future in as_completed(futures):
-                yield future.result()
+        for _, record in run_jobs(run_cell, [(config, c, out / "cells" / c.name) for c in todo], workers):
+            yield record
 
 
 def analyse(table: pd.DataFrame, cells: list[Cell], seed: int = 0) -> dict:
@@ -143,7 +144,7 @@ def analyse(table: pd.DataFrame, cells: list[Cell], seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     if "parameter" in table:  # robustness-sweep points have their own curves, not gaps
         table = table[table["parameter"] == ""]
-    targets = [d for d in table["domain"].unique() if d != "mujoco"]
+    targets = [d for d in table["domain"].unique() if d != SOURCE_DOMAIN]
     per_level = {}
     for level in dict.fromkeys(str(c.level) for c in cells):
         rows = table[table["level"] == level]
@@ -151,7 +152,7 @@ def analyse(table: pd.DataFrame, cells: list[Cell], seed: int = 0) -> dict:
         for target in targets:
             pairs = []
             for _, group in rows.groupby("seed"):
-                source = group[group["domain"] == "mujoco"].sort_values("episode")["normalised_score"].to_numpy()
+                source = group[group["domain"] == SOURCE_DOMAIN].sort_values("episode")["normalised_score"].to_numpy()
                 tgt = group[group["domain"] == target].sort_values("episode")["normalised_score"].to_numpy()
                 if len(source) and len(source) == len(tgt):
                     pairs.append((source, tgt))
@@ -165,7 +166,7 @@ def analyse(table: pd.DataFrame, cells: list[Cell], seed: int = 0) -> dict:
     policies = table.groupby(["cell", "domain"])["normalised_score"].mean().unstack()
     correlation = {}
     for target in targets:
-        s, t = policies["mujoco"].to_numpy(), policies[target].to_numpy()
+        s, t = policies[SOURCE_DOMAIN].to_numpy(), policies[target].to_numpy()
         correlation[target] = {
             "policies": len(s),
             "pearson": metrics.pearson(s, t),
@@ -195,21 +196,25 @@ def sweep(
     workers = max(1, min(workers or os.cpu_count() or 1, len(cells)))
     _execute(config, cells, out, executor, address, workers, progress)
 
+    table, records = _collect(out, cells)
+    summary = SweepSummary.from_dict(
+        {"experiment": config.experiment.name, "cells": [r.to_dict() for r in records], **analyse(table, cells)}
+    )
+    write_sweep_aggregate(out, summary, table)
+    return summary.to_file_dict()
+
+
+def _collect(out: Path, cells: list[Cell]) -> tuple[pd.DataFrame, list[CellRecord]]:
+    """Every finished cell's episodes (with its level and training seed) and every cell's record
+    (without its traceback; a cell that left none is ``missing``)."""
     frames, records = [], []
     for c in cells:
-        path = out / "cells" / c.name / "cell.json"
-        record = json.loads(path.read_text()) if path.is_file() else {"cell": c.name, "status": "missing"}
-        records.append({k: v for k, v in record.items() if k != "traceback"})
-        if record.get("status") == "ok":
-            episodes = pd.read_parquet(out / "cells" / c.name / "eval" / "episodes.parquet")
+        record = read_cell(out / "cells" / c.name, required=False) or CellRecord(cell=c.name, status="missing")
+        records.append(dataclasses.replace(record, traceback=None))
+        if record.ok:
+            episodes = read_episodes(out / "cells" / c.name / "eval")
             frames.append(episodes.assign(cell=c.name, level=str(c.level), train_seed=c.seed))
     if not frames:
         raise StageError(f"every sweep cell failed; see {out}/cells/*/cell.json")
     table = pd.concat(frames, ignore_index=True).drop(columns="seed").rename(columns={"train_seed": "seed"})
-    summary = {"experiment": config.experiment.name, "cells": records, **analyse(table, cells)}
-    # Each aggregate file replaces its predecessor in one rename: a rerun never leaves half of one.
-    tmp = out / f".episodes.parquet.tmp-{os.getpid()}"
-    table.to_parquet(tmp)
-    tmp.replace(out / "episodes.parquet")
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=str))
-    return summary
+    return table, records

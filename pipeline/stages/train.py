@@ -17,28 +17,38 @@ renamed at the end, so an interrupted run leaves nothing half written:
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import io
-import json
 import logging
 import time
 import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import torch
+from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
 import robots
-from pipeline.artifacts import StageError, atomic_output, write_manifest
+from pipeline.artifacts import (
+    StageError,
+    TrainSummary,
+    atomic_output,
+    read_train_log,
+    write_manifest,
+    write_train_config,
+    write_train_log,
+    write_train_summary,
+)
 from pipeline.config import Config
+from pipeline.env import TaskEnv
 from pipeline.metrics import normalised_score
+from pipeline.policy_io import load_torchscript
 from pipeline.rollout import run_episodes, zero_action_policy
 from pipeline.sim import make_simulator
-from pipeline.tasks import make_task
-from pipeline.train.env import TaskEnv
-from randomization.distributions import resolve
+from pipeline.tasks import Task, make_task
+from pipeline.train.rsl_rl_adapter import RslRlVecEnv, runner_config
 
 EVAL_SEED_OFFSET = 10_000
 """Evaluation episodes use seed + this, so they never coincide with training episodes."""
@@ -65,23 +75,12 @@ def _quiet_onnx_exporter():
         log.setLevel(level)
 
 
-def _jit_policy(path: Path):
-    model = torch.jit.load(str(path))
-    model.eval()
-
-    def act(obs: np.ndarray) -> np.ndarray:
-        with torch.inference_mode():
-            return model(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
-
-    return act
-
-
 def evaluate_in_training_domain(config: Config, policy, episodes: int) -> dict:
     """Deterministic policy, ``episodes`` paired episodes (the same starts for the policy and for
     the zero-action baseline that defines score 0), training DR, a fixed evaluation seed."""
     robot = robots.load(config.experiment.robot)
     task = make_task(config.experiment.task, robot)
-    dr = resolve(config.randomization.preset, config.randomization.ranges)
+    dr = config.randomization
     seed = config.experiment.seed + EVAL_SEED_OFFSET
     results = run_episodes(task, make_simulator("mujoco", robot, episodes), dr, seed, policy)
     zero = run_episodes(
@@ -98,6 +97,154 @@ def evaluate_in_training_domain(config: Config, policy, episodes: int) -> dict:
     }
 
 
+@dataclass
+class _Session:
+    """What one training run holds between set-up, the loop and the export."""
+
+    config: Config
+    task: Task
+    venv: RslRlVecEnv
+    runner: OnPolicyRunner
+    iterations: int
+    """Iterations this run adds."""
+    start_iteration: int = 0
+    previous_log: pd.DataFrame | None = None
+    """The log of the run this one resumes."""
+    rows: list[dict] = field(default_factory=list)
+    train_time_s: float = 0.0
+    time_to_threshold_s: float | None = None
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.config.env.num_envs * self.config.ppo.num_steps_per_env
+
+
+def _check_request(config: Config, out_dir: Path, iterations: int | None, device: str | None, resume: bool):
+    iterations = iterations if iterations is not None else config.train.iterations
+    device = device or config.train.device
+    if iterations <= 0:
+        raise StageError(f"--iterations must be positive, got {iterations}")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise StageError("--device cuda: no CUDA device is available on this machine")
+    if resume and not (out_dir / "checkpoint.pt").is_file():
+        raise StageError(f"--resume: {out_dir / 'checkpoint.pt'} does not exist")
+    if out_dir.exists() and not resume:
+        raise StageError(f"{out_dir} already exists; choose another --out, delete it, or pass --resume")
+    return iterations, device
+
+
+def _set_up(config: Config, out_dir: Path, iterations: int, device: str, resume: bool) -> _Session:
+    """Seed, build the batched environment and the rsl-rl runner; load the checkpoint to resume."""
+    seed = config.experiment.seed
+    _seed_everything(seed)
+    robot = robots.load(config.experiment.robot)
+    task = make_task(config.experiment.task, robot)
+    sim = make_simulator("mujoco", robot, config.env.num_envs, threads=config.env.threads)
+    venv = RslRlVecEnv(TaskEnv(task, sim, config.randomization, seed), device)
+    with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model architecture
+        runner = OnPolicyRunner(venv, runner_config(config), log_dir=None, device=device)
+    session = _Session(config, task, venv, runner, iterations)
+    if resume:
+        runner.load(str(out_dir / "checkpoint.pt"), map_location=device)
+        session.start_iteration = runner.current_learning_iteration
+        session.previous_log = read_train_log(out_dir, required=False)
+    return session
+
+
+def _iteration(session: _Session, it: int, tmp: Path) -> dict:
+    """One PPO iteration and its log row (with a quick evaluation every eval_interval iterations)."""
+    config, runner, venv = session.config, session.runner, session.venv
+    t0 = time.perf_counter()
+    runner.learn(1)
+    # rsl-rl leaves current_learning_iteration at the last finished one; learn(1) in a
+    # loop must advance it, or iterations (and resumed runs) would repeat numbers.
+    runner.current_learning_iteration = it + 1
+    elapsed = time.perf_counter() - t0
+    session.train_time_s += elapsed
+    finished, venv.finished = venv.finished, []
+    returns = np.concatenate([e["return"] for e in finished]) if finished else np.array([])
+    success = np.concatenate([e["success"] for e in finished]) if finished else np.array([])
+    row = {
+        "iteration": it,
+        "mean_episode_return": float(returns.mean()) if returns.size else float("nan"),
+        "episode_success_rate": float(success.mean()) if success.size else float("nan"),
+        "episodes": int(returns.size),
+        "action_std": float(runner.alg.get_policy().output_std.detach().mean()),
+        "learning_rate": float(runner.alg.learning_rate),
+        "iteration_time_s": elapsed,
+        "steps_per_s": session.steps_per_iteration / elapsed,
+        "wall_time_s": session.train_time_s,
+    }
+    interval = config.train.eval_interval
+    if interval and (it + 1 - session.start_iteration) % interval == 0 and session.time_to_threshold_s is None:
+        runner.export_policy_to_jit(str(tmp), "policy.pt")
+        quick = evaluate_in_training_domain(config, load_torchscript(tmp / "policy.pt"), QUICK_EVAL_EPISODES)
+        row["eval_success_rate"] = quick["success_rate"]
+        if row["eval_success_rate"] >= config.train.success_threshold:
+            session.time_to_threshold_s = session.train_time_s
+    return row
+
+
+def _loop(session: _Session, tmp: Path, progress: bool) -> None:
+    """The PPO iterations, logged to TensorBoard and the progress bar."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(log_dir=str(tmp / "tensorboard"), purge_step=session.start_iteration)
+    first = session.start_iteration
+    bar = tqdm(
+        range(first, first + session.iterations),
+        desc=f"train {session.config.experiment.name}",
+        disable=not progress,
+        unit="it",
+    )
+    for it in bar:
+        row = _iteration(session, it, tmp)
+        session.rows.append(row)
+        for key, value in row.items():
+            if key not in ("iteration",) and np.isfinite(value):
+                writer.add_scalar(f"train/{key}", value, it)
+        bar.set_postfix(
+            reward=f"{row['mean_episode_return']:.1f}",
+            success=f"{row['episode_success_rate']:.2f}",
+            steps_s=f"{row['steps_per_s']:.0f}",
+        )
+    writer.close()
+
+
+def _export(session: _Session, tmp: Path) -> TrainSummary:
+    """Checkpoint, TorchScript and ONNX policies, contract, log, config, final evaluation, summary."""
+    config, runner = session.config, session.runner
+    runner.save(str(tmp / "checkpoint.pt"))
+    runner.export_policy_to_jit(str(tmp), "policy.pt")
+    with _quiet_onnx_exporter():
+        runner.export_policy_to_onnx(str(tmp), "policy.onnx")
+    session.task.contract().save(tmp / "policy.json")
+    log = pd.DataFrame(session.rows)
+    previous = session.previous_log
+    if previous is not None:
+        log = pd.concat([previous, log], ignore_index=True)
+    write_train_log(tmp, log)
+    write_train_config(tmp, config.to_dict())
+    evaluation = evaluate_in_training_domain(config, load_torchscript(tmp / "policy.pt"), config.train.eval_episodes)
+    total = session.start_iteration + session.iterations
+    summary = TrainSummary.from_dict(
+        {
+            **evaluation,
+            "iterations": total,
+            "train_wall_time_s": session.train_time_s
+            + (float(previous["iteration_time_s"].sum()) if previous is not None else 0.0),
+            "steps_per_s": session.steps_per_iteration * session.iterations / session.train_time_s,
+            "env_steps": session.steps_per_iteration * total,
+            "time_to_threshold_s": session.time_to_threshold_s,
+            "success_threshold": config.train.success_threshold,
+        }
+    )
+    write_train_summary(tmp, summary)
+    seed = config.experiment.seed
+    write_manifest(tmp, seeds={"experiment": seed, "evaluation": seed + EVAL_SEED_OFFSET}, config=config.to_dict())
+    return summary
+
+
 def train(
     config: Config,
     out_dir: Path,
@@ -106,122 +253,11 @@ def train(
     resume: bool = False,
     progress: bool = True,
 ) -> dict:
-    """Train a policy and write its folder to ``out_dir``; returns the summary."""
-    from rsl_rl.runners import OnPolicyRunner
-
-    from pipeline.train.rsl_rl_adapter import RslRlVecEnv, runner_config
-
+    """Train a policy and write its folder to ``out_dir``; returns summary.json's content."""
     out_dir = Path(out_dir)
-    iterations = iterations if iterations is not None else config.train.iterations
-    device = device or config.train.device
-    if iterations <= 0:
-        raise StageError(f"--iterations must be positive, got {iterations}")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise StageError("--device cuda: no CUDA device is available on this machine")
-    checkpoint = out_dir / "checkpoint.pt"
-    if resume and not checkpoint.is_file():
-        raise StageError(f"--resume: {checkpoint} does not exist")
-    if out_dir.exists() and not resume:
-        raise StageError(f"{out_dir} already exists; choose another --out, delete it, or pass --resume")
-
-    seed = config.experiment.seed
-    _seed_everything(seed)
-    robot = robots.load(config.experiment.robot)
-    task = make_task(config.experiment.task, robot)
-    dr = resolve(config.randomization.preset, config.randomization.ranges)
-    sim = make_simulator("mujoco", robot, config.env.num_envs)
-    env = TaskEnv(task, sim, dr, seed)
-    venv = RslRlVecEnv(env, device)
-    with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model architecture
-        runner = OnPolicyRunner(venv, runner_config(config), log_dir=None, device=device)
-    start_iteration = 0
-    previous_log = None
-    if resume:
-        runner.load(str(checkpoint), map_location=device)
-        start_iteration = runner.current_learning_iteration
-        log_path = out_dir / "train_log.parquet"
-        previous_log = pd.read_parquet(log_path) if log_path.is_file() else None
-
-    from torch.utils.tensorboard import SummaryWriter
-
+    iterations, device = _check_request(config, out_dir, iterations, device, resume)
+    session = _set_up(config, out_dir, iterations, device, resume)
     with atomic_output(out_dir, replace=resume) as tmp:
-        writer = SummaryWriter(log_dir=str(tmp / "tensorboard"), purge_step=start_iteration)
-        rows = []
-        steps_per_iteration = config.env.num_envs * config.ppo.num_steps_per_env
-        train_time = 0.0
-        time_to_threshold = None
-        bar = tqdm(
-            range(start_iteration, start_iteration + iterations),
-            desc=f"train {config.experiment.name}",
-            disable=not progress,
-            unit="it",
-        )
-        for it in bar:
-            t0 = time.perf_counter()
-            runner.learn(1)
-            # rsl-rl leaves current_learning_iteration at the last finished one; learn(1) in a
-            # loop must advance it, or iterations (and resumed runs) would repeat numbers.
-            runner.current_learning_iteration = it + 1
-            elapsed = time.perf_counter() - t0
-            train_time += elapsed
-            finished = venv.finished
-            venv.finished = []
-            returns = np.concatenate([e["return"] for e in finished]) if finished else np.array([])
-            success = np.concatenate([e["success"] for e in finished]) if finished else np.array([])
-            row = {
-                "iteration": it,
-                "mean_episode_return": float(returns.mean()) if returns.size else float("nan"),
-                "episode_success_rate": float(success.mean()) if success.size else float("nan"),
-                "episodes": int(returns.size),
-                "action_std": float(runner.alg.get_policy().output_std.detach().mean()),
-                "learning_rate": float(runner.alg.learning_rate),
-                "iteration_time_s": elapsed,
-                "steps_per_s": steps_per_iteration / elapsed,
-                "wall_time_s": train_time,
-            }
-            quick = config.train.eval_interval and ((it + 1 - start_iteration) % config.train.eval_interval == 0)
-            if quick and time_to_threshold is None:
-                jit_path = tmp / "policy.pt"
-                runner.export_policy_to_jit(str(tmp), "policy.pt")
-                row["eval_success_rate"] = evaluate_in_training_domain(
-                    config, _jit_policy(jit_path), QUICK_EVAL_EPISODES
-                )["success_rate"]
-                if row["eval_success_rate"] >= config.train.success_threshold:
-                    time_to_threshold = train_time
-            rows.append(row)
-            for key, value in row.items():
-                if key not in ("iteration",) and np.isfinite(value):
-                    writer.add_scalar(f"train/{key}", value, it)
-            bar.set_postfix(
-                reward=f"{row['mean_episode_return']:.1f}",
-                success=f"{row['episode_success_rate']:.2f}",
-                steps_s=f"{row['steps_per_s']:.0f}",
-            )
-        writer.close()
-
-        runner.save(str(tmp / "checkpoint.pt"))
-        runner.export_policy_to_jit(str(tmp), "policy.pt")
-        with _quiet_onnx_exporter():
-            runner.export_policy_to_onnx(str(tmp), "policy.onnx")
-        task.contract().save(tmp / "policy.json")
-        log = pd.DataFrame(rows)
-        if previous_log is not None:
-            log = pd.concat([previous_log, log], ignore_index=True)
-        log.to_parquet(tmp / "train_log.parquet")
-        (tmp / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
-        evaluation = evaluate_in_training_domain(config, _jit_policy(tmp / "policy.pt"), config.train.eval_episodes)
-        summary = {
-            **evaluation,
-            "iterations": start_iteration + iterations,
-            "train_wall_time_s": train_time
-            + (float(previous_log["iteration_time_s"].sum()) if previous_log is not None else 0.0),
-            "steps_per_s": steps_per_iteration * iterations / train_time,
-            "env_steps": steps_per_iteration * (start_iteration + iterations),
-            "time_to_threshold_s": time_to_threshold,
-            "success_threshold": config.train.success_threshold,
-        }
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
-        write_manifest(
-            tmp, seeds={"experiment": seed, "evaluation": seed + EVAL_SEED_OFFSET}, config=dataclasses.asdict(config)
-        )
-    return summary
+        _loop(session, tmp, progress)
+        summary = _export(session, tmp)
+    return summary.to_file_dict()

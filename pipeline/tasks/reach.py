@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.sim import JointState
+from pipeline.sim.kinematics import PointKinematics
 from pipeline.tasks.base import Task, term
-from robots.kinematics import PointKinematics
 
 WORKSPACE_M = (np.array([0.35, -0.25, 0.25]), np.array([0.6, 0.25, 0.6]))
 """Target box (world frame, metres) in front of the robot."""

@@ -12,7 +12,7 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 from pipeline.config import Config
-from pipeline.train.env import StepResult, TaskEnv
+from pipeline.env import StepResult, TaskEnv
 
 
 class RslRlVecEnv(VecEnv):

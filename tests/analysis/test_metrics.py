@@ -73,3 +73,23 @@ def test_replay_error_by_hand():
     assert metrics.replay_error(a, b) == pytest.approx(0.5)
     with pytest.raises(ValueError, match="differ in shape"):
         metrics.replay_error(a, b[:3])
+
+
+def test_one_sided_lower_bound_is_the_former_gate_bootstrap_draw_for_draw():
+    """The gate's 4000-sample bound through the shared resampling equals, bit for bit, the code the
+    gate had before (its own rng.integers draw and row means)."""
+    differences = np.random.default_rng(3).normal(0.02, 0.05, 60)
+    bound = metrics.one_sided_lower_bound(differences, np.random.default_rng(0), samples=4000)
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, differences.size, size=(4000, differences.size))
+    assert bound == float(np.quantile(differences[idx].mean(axis=1), 0.05))
+    assert bound < differences.mean()
+
+
+def test_one_sided_lower_bound_by_hand_and_the_shared_draws():
+    # A constant paired difference: every resample has that mean.
+    assert metrics.one_sided_lower_bound(np.full(20, 0.3), np.random.default_rng(0)) == pytest.approx(0.3)
+    # The same generator state gives the same resamples to every bootstrap.
+    a = metrics.resample_indices(np.random.default_rng(5), 7, 11)
+    b = np.random.default_rng(5).integers(0, 7, size=(11, 7))
+    assert a.shape == (11, 7) and (a == b).all()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from collections import defaultdict
 from pathlib import Path
@@ -62,7 +61,6 @@ def eval_dir(tmp_path: Path) -> Path:
     out.mkdir()
     pd.DataFrame(rows).to_parquet(out / "trajectories.parquet")
     (out / "robot.urdf").write_text(URDF)
-    (out / "summary.json").write_text(json.dumps({"robot": "two_link", "task": "reach"}))
     return out
 
 

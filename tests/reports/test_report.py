@@ -1,7 +1,8 @@
-"""Report stage: rendering from evaluate and sweep output files, escaping, strict templates, imports."""
+"""Report stage (reports.build): rendering from evaluate and sweep output files, escaping, strict templates, imports."""
 
 from __future__ import annotations
 
+import ast
 import json
 import os
 import re
@@ -14,10 +15,12 @@ import jinja2
 import pandas as pd
 import pytest
 
+from pipeline.artifacts import SweepSummary, write_sweep_aggregate
 from pipeline.cli import main
 from pipeline.stages.evaluate import evaluate
-from pipeline.stages.report import report
+from pipeline.stages.regress import baseline as write_baselines
 from pipeline.stages.sweep import Cell, analyse
+from reports.build import report
 from reports.render import environment, render
 from tests.support import REPO
 
@@ -45,8 +48,7 @@ def make_sweep(out: Path, cells: list[tuple[str, int, Path]], policy_dir: Path) 
     )
     table = pd.concat(frames, ignore_index=True).drop(columns="seed").rename(columns={"train_seed": "seed"})
     summary = {"experiment": "fixture-sweep", "cells": records, **analyse(table, [Cell(c[0], c[1]) for c in cells])}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    table.to_parquet(out / "episodes.parquet")
+    write_sweep_aggregate(out, SweepSummary.from_dict(summary), table)
     return out
 
 
@@ -123,7 +125,7 @@ def test_a_missing_template_variable_is_an_error_not_a_blank():
 
 def test_report_reads_files_only(evaluated, tmp_path):
     code = (
-        "import sys; from pathlib import Path; from pipeline.stages.report import report; "
+        "import sys; from pathlib import Path; from reports.build import report; "
         f"report([Path({str(evaluated[0])!r})], Path({str(tmp_path / 'r')!r}), baselines_dir=None); "
         "loaded = [m for m in ('torch', 'rsl_rl', 'mujoco', 'pybullet', 'pinocchio', 'pipeline.sim') if m in sys.modules]; "
         "print(loaded); sys.exit(1 if loaded else 0)"
@@ -228,18 +230,44 @@ def test_report_renders_in_headless_chromium(sweep_dir, tmp_path):
 
 
 def test_headline_passes_or_fails_against_a_committed_baseline(evaluated, tmp_path):
-    from reports.gate import make_baseline
-
     eval_dir, summary = evaluated
     baselines = tmp_path / "baselines"
-    baselines.mkdir()
-    baseline = make_baseline(eval_dir)
-    (baselines / f"{summary['experiment']}.json").write_text(json.dumps(baseline))
+    [(path, _)] = write_baselines([eval_dir], baselines)
+    assert path == baselines / f"{summary['experiment']}.json"
     html = report([eval_dir], tmp_path / "same", baselines_dir=baselines, recording=False).read_text()
     assert html.count('<span class="pass"') == len(summary["targets"]) and '<span class="fail"' not in html
+    baseline = json.loads(path.read_text())
     baseline["targets"]["pybullet"]["scores"] = [s + 0.2 for s in baseline["source"]["scores"]]  # stricter
-    (baselines / f"{summary['experiment']}.json").write_text(json.dumps(baseline))
+    path.write_text(json.dumps(baseline))
     html = report([eval_dir], tmp_path / "strict", baselines_dir=baselines, recording=False).read_text()
     assert html.count('<span class="fail"') == 1 and 'data-target="pybullet"' in html
     headline = json.loads((tmp_path / "strict" / "report.json").read_text())["headline"]
     assert [r["target"] for r in headline if r["baseline"] == "fail"] == ["pybullet"]
+
+
+def _imports(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0:
+            names.add(node.module)
+    return names
+
+
+def test_the_import_rule_reports_use_the_files_layer_and_pipeline_does_not_use_reports():
+    """reports/ imports only pipeline.artifacts, pipeline.metrics and pipeline.gate of the pipeline
+    (and robots in recording.py); nothing in pipeline/ but the command line imports reports."""
+    allowed = ("pipeline.artifacts", "pipeline.metrics", "pipeline.gate")
+    for path in sorted((REPO / "reports").glob("*.py")):
+        for name in _imports(path):
+            top = name.split(".")[0]
+            if top == "pipeline":
+                assert name.startswith(allowed), f"{path.name} imports {name}"
+            elif top == "robots":
+                assert path.name == "recording.py", f"{path.name} imports {name}"
+    for path in sorted((REPO / "pipeline").rglob("*.py")):
+        if path.name != "cli.py" or path.parent.name != "pipeline":
+            bad = [n for n in _imports(path) if n.split(".")[0] == "reports"]
+            assert not bad, f"{path.relative_to(REPO)} imports {bad}"

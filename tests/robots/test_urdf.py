@@ -157,3 +157,47 @@ def test_bad_metadata_names_the_key(tmp_path):
         build_robot(urdf, {"actuator": {"kind": "hydraulic"}}, "meta.toml")
     with pytest.raises(RobotError, match="default_pose.slide_b"):
         build_robot(urdf, {"default_pose": {"slide_b": 5.0}}, "meta.toml")
+
+
+def test_physics_urdf_is_sanitised_for_every_engine(write_urdf):
+    import xml.etree.ElementTree as ET
+
+    joints = (
+        GOOD_JOINT.replace('xyz="0 1 0"', 'xyz="0 3 4"')
+        + '<joint name="c" type="continuous"><parent link="l"/><child link="t"/><axis xyz="0 0 2"/>'
+        '<limit lower="0" upper="0" effort="1" velocity="1"/></joint>'
+        '<gazebo reference="l"><mu1>0.2</mu1></gazebo><transmission name="tr"/>'
+    )
+    text = one_link(rod(), joints).replace("</robot>", f'<link name="t">{rod(0.2)}</link></robot>')
+    robot = robots.robot_from_urdf(write_urdf(text))
+    physics = ET.fromstring(robot.urdf.physics_urdf)
+    axes = {j.get("name"): j.find("axis").get("xyz") for j in physics.iter("joint")}
+    assert axes == {"j": "0.0 0.6 0.8", "c": "0.0 0.0 1.0"}  # unit axes: PyBullet would scale the joint
+    limit = physics.find("joint[@name='c']/limit")
+    assert "lower" not in limit.attrib and "upper" not in limit.attrib and limit.get("effort") == "1"
+    assert physics.find("gazebo") is None and physics.find("transmission") is None
+    assert robot.urdf.root_link == "base" and robot.joint_names == ("j", "c")
+
+
+def test_pd_robots_need_gains_for_every_actuated_joint():
+    from robots.model import build_robot
+    from robots.urdf import parse_urdf
+
+    urdf = parse_urdf(tree_urdf())
+    gains = {n: 2.0 for n in ("hinge_b2", "hinge_a", "slide_b", "hinge_a2")}
+    with pytest.raises(RobotError, match="actuator.kp has no value for joint 'hinge_b2'"):
+        build_robot(urdf, {"actuator": {"kind": "pd"}}, "meta.toml")
+    robot = build_robot(
+        urdf, {"actuator": {"kind": "pd", "joints": ["hinge_a"], "kp": {"hinge_a": 3}, "kd": {"hinge_a": 0.5}}}, "m"
+    )
+    assert robot.actuated == ("hinge_a",) and robot.kp == (3.0,) and robot.kd == (0.5,)
+    robot = build_robot(
+        urdf, {"actuator": {"kind": "pd", "kp": gains, "kd": gains, "torque_limit": {"slide_b": 7}}}, "m"
+    )
+    assert robot.torque_limit == (10.0, robots.model.DEFAULT_TORQUE_LIMIT, 7.0, 10.0)
+
+
+def test_unspecified_default_pose_keeps_clear_of_the_limits(write_urdf):
+    text = one_link(rod(), GOOD_JOINT.replace('lower="-1" upper="1"', 'lower="0.3" upper="2.3"'))
+    robot = robots.robot_from_urdf(write_urdf(text))
+    assert robot.default_pose == (pytest.approx(0.5),)  # 0 clipped to a tenth of the range inside

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 import robots
-from pipeline.parity import format_table, run_parity
 from pipeline.sim import mujoco_backend
+from pipeline.sim.parity import format_table, run_parity
 from tests.support import ROBOT_NAMES
 
 

@@ -3,8 +3,6 @@ way it says."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -12,17 +10,16 @@ import robots
 from pipeline.rollout import run_episodes
 from pipeline.sim import JointState, make_simulator
 from pipeline.tasks import make_task
-from randomization import ParamError
+from randomization import ParamBatch, ParamError
 from randomization.distributions import resolve
-from randomization.profiles import PROFILES, RealityProfile
+from randomization.profiles import PROFILES, RealityProfile, make_profile
 
 NOMINAL = PROFILES["nominal"]
 
 
-def _proxy(robot, profile, n=1):
-    sim = make_simulator("proxy", robot, n, profile)
-    sim.set_params(profile.randomization().sample_params(robot, n, np.random.default_rng(0)))
-    return sim
+def _proxy(robot, world, n=1):
+    """The proxy at a whole profile: it applies the physics and proxy terms itself."""
+    return make_simulator("proxy", robot, n, world)
 
 
 @pytest.mark.parametrize("name", robots.available())
@@ -56,7 +53,7 @@ def test_payload_increases_gravity_torque_by_m_g_r():
     robot = robots.load("acrobot")
     pose = np.array([np.pi / 2, 0.0])  # both links horizontal along +x
     base = _gravity_torque(robot, NOMINAL, pose)
-    payload = dataclasses.replace(NOMINAL, name="p", payload_mass_fraction=0.5, payload_link="forearm")
+    payload = make_profile("p", payload_mass_fraction=0.5, payload_link="forearm")
     loaded = _gravity_torque(robot, payload, pose)
     m = 0.5 * 1.0  # half the forearm's 1 kg
     r = 1.5  # the forearm's COM: 1 m + 0.5 m from the shoulder
@@ -69,7 +66,7 @@ def test_payload_increases_gravity_torque_by_m_g_r():
 def test_latency_delays_the_response_by_exactly_k_control_steps(k):
     robot = robots.load("cartpole")
     task = make_task("cartpole_swingup", robot)
-    profile = dataclasses.replace(NOMINAL, name="lat", latency_steps=k)
+    world = make_profile("lat", latency_steps=k)
     kicks = []
 
     calls = {"t": 0}
@@ -79,9 +76,9 @@ def test_latency_delays_the_response_by_exactly_k_control_steps(k):
         calls["t"] += 1
         return action
 
-    from pipeline.train.env import TaskEnv
+    from pipeline.env import TaskEnv
 
-    env = TaskEnv(task, _proxy(robot, profile), profile.randomization(), seed=0)
+    env = TaskEnv(task, _proxy(robot, world), resolve("none"), seed=0, loop=world.loop)
     obs, _ = env.observe()
     v0 = env.state.joint_vel[0, 0]
     for _ in range(k + 3):
@@ -104,10 +101,10 @@ def test_friction_dissipates_energy_and_sticks_without_chatter():
         return sim, np.array(velocities)
 
     _, free = energy_after(NOMINAL)
-    sticky = dataclasses.replace(NOMINAL, name="f", coulomb_friction=0.5, stiction_ratio=2.0)
+    sticky = make_profile("f", coulomb_friction=0.5, stiction_ratio=2.0)
     _, rubbed = energy_after(sticky)
     assert np.abs(rubbed[-20:]).max() < np.abs(free[-20:]).max()
-    strong = dataclasses.replace(NOMINAL, name="s", coulomb_friction=20.0)
+    strong = make_profile("s", coulomb_friction=20.0)
     _, stuck = energy_after(strong, steps=20)
     assert np.abs(stuck).max() < 1e-6  # held at rest: no chatter
 
@@ -118,8 +115,8 @@ def test_motor_lag_and_torque_speed_limit_reduce_the_applied_torque():
     speeds = {}
     for label, profile in {
         "ideal": NOMINAL,
-        "lag": dataclasses.replace(NOMINAL, name="lag", motor_time_constant_s=0.05),
-        "speed": dataclasses.replace(NOMINAL, name="speed", torque_speed_limit=0.05),
+        "lag": make_profile("lag", motor_time_constant_s=0.05),
+        "speed": make_profile("speed", torque_speed_limit=0.05),
     }.items():
         sim = _proxy(robot, profile)
         sim.reset(start)
@@ -167,14 +164,14 @@ def test_episodes_pair_across_domains():
     """The same seed gives the same initial states and goals in every domain."""
     robot = robots.load("panda")
     task = make_task("panda_reach", robot)
-    from pipeline.train.env import TaskEnv
+    from pipeline.env import TaskEnv
 
     starts = []
     for backend, dr in (
         ("mujoco", resolve("none")),
         ("mujoco", resolve("high")),
         ("pybullet", resolve("none")),
-        ("proxy", PROFILES["severe"].randomization()),
+        ("proxy", resolve("none")),
     ):
         env = TaskEnv(
             task, make_simulator(backend, robot, 5, PROFILES["severe"] if backend == "proxy" else None), dr, seed=7
@@ -183,3 +180,32 @@ def test_episodes_pair_across_domains():
     for pos, goal in starts[1:]:
         np.testing.assert_allclose(pos, starts[0][0], atol=1e-12)
         np.testing.assert_array_equal(goal, starts[0][1])
+
+
+@pytest.mark.parametrize("name", robots.available())
+def test_a_proxy_built_from_a_profile_is_the_whole_profile(name):
+    """No half profiles: the proxy applies the physics terms itself, at construction and on top of
+    every set_params, so its parameters in effect are the profile's whatever the caller sets."""
+    robot = robots.load(name)
+    severe = PROFILES["severe"]
+    sim = make_simulator("proxy", robot, 2, severe)
+    expected = severe.physics.compose(ParamBatch.nominal(robot, 2))
+    for _ in range(2):
+        for field in ("link_mass_scale", "joint_friction_delta", "pd_gain_scale", "torque_limit_scale"):
+            np.testing.assert_array_equal(getattr(sim.params, field), getattr(expected, field))
+        sim.set_params(ParamBatch.nominal(robot, 2))  # relative to the training nominal: the profile stays
+
+
+def test_the_proxy_world_without_proxy_terms_is_pinocchio_at_the_physics_terms():
+    robot = robots.load("panda")
+    world = make_profile("physics-only", mass_error=0.2, viscous_damping=0.05, pd_gain_error=-0.2)
+    proxy = make_simulator("proxy", robot, 1, world)
+    pinocchio = make_simulator("pinocchio", robot, 1)
+    pinocchio.set_params(world.physics.compose(ParamBatch.nominal(robot, 1)))
+    start = JointState(np.array([robot.default_pose]) + 0.1, np.zeros((1, robot.n_joints)))
+    command = np.array(robot.default_pose)[robot.actuated_index][None] + 0.3
+    for sim in (proxy, pinocchio):
+        sim.reset(start)
+        for _ in range(20):
+            sim.step(command)
+    np.testing.assert_array_equal(proxy.state().joint_pos, pinocchio.state().joint_pos)

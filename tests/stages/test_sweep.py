@@ -13,7 +13,8 @@ import pytest
 from pipeline import metrics
 from pipeline.config import SweepConfig
 from pipeline.stages import sweep as sweep_stage
-from pipeline.stages.sweep import sweep
+from pipeline.stages.sweep import Cell, cell_config, sweep
+from randomization import PRESETS
 from tests.support import tiny
 
 
@@ -84,7 +85,7 @@ def test_a_failing_cell_is_recorded_and_the_others_finish(tmp_path, monkeypatch)
     original = train_stage.train
 
     def flaky(config, out_dir, **kwargs):
-        if config.randomization.preset == "low":
+        if config.randomization == PRESETS["low"]:
             raise RuntimeError("injected failure")
         return original(config, out_dir, **kwargs)
 
@@ -132,3 +133,11 @@ def test_bad_sweep_config_is_refused(tmp_path):
     path.write_text("[experiment]\nname='x'\ntask='cartpole_swingup'\nrobot='cartpole'\n[sweep]\nseeds=[]\n")
     with pytest.raises(ConfigError, match="must not be empty"):
         load_config(path)
+
+
+def test_a_cell_replaces_the_resolved_randomization():
+    config = tiny_sweep()
+    assert cell_config(config, Cell("medium", 3)).randomization == PRESETS["medium"]
+    scaled = cell_config(config, Cell(0.5, 3))
+    assert scaled.randomization == config.randomization.scaled(0.5)
+    assert scaled.experiment.seed == 3

@@ -17,15 +17,15 @@ import torch
 
 import robots
 from pipeline.config import ConfigError, load_config
+from pipeline.env import TaskEnv
 from pipeline.policy_io import ContractError, PolicyContract
 from pipeline.sim import make_simulator
+from pipeline.sim.kinematics import PointKinematics
 from pipeline.stages.train import train
 from pipeline.tasks import TASKS, make_task
-from pipeline.train.env import TaskEnv
 from pipeline.train.rsl_rl_adapter import RslRlVecEnv, runner_config
 from randomization import ParamError
-from randomization.distributions import PRESETS, resolve
-from robots.kinematics import PointKinematics
+from randomization.distributions import PRESETS, DomainRandomization, resolve
 from tests.support import CONFIGS, ROBOT_NAMES, tiny
 
 
@@ -288,3 +288,18 @@ def test_bad_config_on_the_command_line_exits_2_without_output(tmp_path):
     )
     assert result.returncode == 2 and "experiment.task: unknown task 'nope'" in result.stderr
     assert "Traceback" not in result.stderr and not (tmp_path / "out").exists()
+
+
+def test_config_json_holds_the_resolved_randomization(policy_dir):
+    saved = json.loads((policy_dir / "config.json").read_text())
+    assert DomainRandomization.from_dict(saved["randomization"]) == tiny(iterations=2).randomization
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_env_threads_reach_the_mujoco_batch(threads, tmp_path):
+    from pipeline.stages.train import _set_up
+
+    config = tiny()
+    config = dataclasses.replace(config, env=dataclasses.replace(config.env, threads=threads))
+    session = _set_up(config, tmp_path / "out", iterations=1, device="cpu", resume=False)
+    assert session.venv.env.sim.batch.nthread == threads

@@ -32,6 +32,7 @@ from itertools import combinations
 import numpy as np
 
 from pipeline.sim import BACKENDS, JointState, make_simulator, simulator_class
+from pipeline.sim.reference import RigidBodyReference
 from randomization import PARAM_FIELDS, ParamBatch, PhysicsParams
 from robots import Robot
 
@@ -59,9 +60,7 @@ def perturbed_params(robot: Robot) -> PhysicsParams:
     wrist and a 5 kg shoulder get the same relative perturbation): damping with a 10 s time
     constant, friction able to decelerate the joint at 2 rad/s², armature 10 % of the inertia.
     """
-    from pipeline.sim.pinocchio_backend import PinocchioSimulator
-
-    inertia = np.diag(PinocchioSimulator(robot, 1).joint_inertia(np.array(robot.default_pose)))
+    inertia = np.diag(RigidBodyReference(robot).joint_inertia(np.array(robot.default_pose)))
     return PhysicsParams(
         link_mass_scale={n: 1.3 for n in robot.link_names},
         link_inertia_scale={n: 0.8 for n in robot.link_names},
@@ -87,8 +86,6 @@ def sample_states(robot: Robot, n: int, rng: np.random.Generator) -> tuple[Joint
     Torques are sized by the robot's own inertia, not drawn up to the URDF effort limit: a limit of
     35 N·m on a 20 g link means 1e5 rad/s², where friction is set-valued in every sample.
     """
-    from pipeline.sim.pinocchio_backend import PinocchioSimulator
-
     lower, upper = robot.position_limits()
     lower = np.where(np.isfinite(lower), lower, -np.pi)
     upper = np.where(np.isfinite(upper), upper, np.pi)
@@ -98,9 +95,8 @@ def sample_states(robot: Robot, n: int, rng: np.random.Generator) -> tuple[Joint
     speed = rng.uniform(MIN_SLIDING_SPEED, 2.0, size=(n, robot.n_joints))
     vel = speed * rng.choice([-1.0, 1.0], size=(n, robot.n_joints))
     u = rng.uniform(-20.0, 20.0, size=(n, robot.n_joints))
-    ref = PinocchioSimulator(robot, 1)
-    zero = np.zeros(robot.n_joints)
-    torque = np.array([ref.inverse_dynamics(pos[i], zero, zero) + ref.joint_inertia(pos[i]) @ u[i] for i in range(n)])
+    ref = RigidBodyReference(robot)
+    torque = np.array([ref.gravity_torque(pos[i]) + ref.joint_inertia(pos[i]) @ u[i] for i in range(n)])
     return JointState(pos, vel), torque
 
 
@@ -111,17 +107,16 @@ def sliding_mask(robot: Robot, params: PhysicsParams, state: JointState, torque:
     differently (MuJoCo's soft constraint leaves ~1e-5 relative there), so the acceleration check
     compares friction where it is -F sign(v) in every engine; sticking is compared in rollouts.
     """
-    from pipeline.sim.pinocchio_backend import PinocchioSimulator
-
     resolved = ParamBatch.from_params(robot, params, 1)
     has_friction = resolved.joint_friction(robot)[0] > 0
     if not has_friction.any():
         return np.ones(state.num_envs, dtype=bool)
     frictionless = params.to_dict()
     frictionless["joint_friction_delta"] = {j.name: -j.friction for j in robot.joints}
-    ref = PinocchioSimulator(robot, state.num_envs)
-    ref.set_params(ParamBatch.from_params(robot, PhysicsParams.from_dict(frictionless), state.num_envs))
-    acc = ref.forward_dynamics(state, torque)
+    ref = RigidBodyReference(robot, PhysicsParams.from_dict(frictionless))
+    acc = np.array(
+        [ref.forward_dynamics(q, qd, tau) for q, qd, tau in zip(state.joint_pos, state.joint_vel, torque, strict=True)]
+    )
     keeps = np.abs(state.joint_vel) > 3.0 * robot.timestep_s * np.abs(acc)
     return np.all(keeps | ~has_friction, axis=1)
 
@@ -148,8 +143,6 @@ def make_rollout(robot: Robot, params: PhysicsParams, duration_s: float, rng: np
     limits. Unactuated joints get no torque and move passively.
     PD robots: position targets within 0.3 rad of the default pose, held per control step.
     """
-    from pipeline.sim.pinocchio_backend import PinocchioSimulator
-
     idx = robot.actuated_index
     q0 = np.array(robot.default_pose)
     if robot.actuator_kind == "pd":
@@ -165,8 +158,7 @@ def make_rollout(robot: Robot, params: PhysicsParams, duration_s: float, rng: np
     amplitude = direction * np.minimum(0.5, 0.5 * room) * rng.uniform(0.5, 1.0, size=robot.n_joints)
     total_s = steps * robot.timestep_s
     w = np.pi / (3 * total_s)
-    ref = PinocchioSimulator(robot, 1)
-    ref.set_params(ParamBatch.from_params(robot, params, 1))
+    ref = RigidBodyReference(robot, params)
     commands = []
     for k in range(steps):
         t = k * robot.timestep_s
@@ -294,12 +286,9 @@ def explicit_damping_warnings(robot: Robot, params: PhysicsParams) -> list[str]:
     """Joints whose damping PyBullet's explicit integration cannot take at this timestep.
 
     Explicit damping is stable while h D / M_jj < 2 (M_jj the joint's inertia at the default pose)."""
-    from pipeline.sim.pinocchio_backend import PinocchioSimulator
-
-    ref = PinocchioSimulator(robot, 1)
-    ref.set_params(ParamBatch.from_params(robot, params, 1))
+    ref = RigidBodyReference(robot, params)
     inertia = np.diag(ref.joint_inertia(np.array(robot.default_pose)))
-    ratio = robot.timestep_s * ref.params.joint_damping(robot)[0] / inertia
+    ratio = robot.timestep_s * ref.joint_damping / inertia
     return [
         f"PyBullet's explicit damping is unstable on {name} (h D / M = {r:.3g}, needs < 2)"
         for name, r in zip(robot.joint_names, ratio, strict=True)

@@ -1,8 +1,10 @@
 """A domain-randomised, batched task environment over any Simulator (numpy, engine-neutral).
 
 Each environment resamples its physical parameters, action latency and observation bias at every
-reset, from an explicit RNG. Observation noise is drawn per step; pushes (random force impulses on
-a random link, held for one control step) need a backend that applies link forces (MuJoCo).
+reset, from an explicit RNG; a fixed world's loop terms (``randomization.profiles.LoopTerms``:
+latency, control-period jitter, sensor noise, bias and quantisation) act on top. Observation
+noise is drawn per step; pushes (random force impulses on a random link, held for one control
+step) need a backend that applies link forces (MuJoCo).
 Episodes that blow up (non-finite or exploding state) end as diverged failures and the run goes on.
 """
 
@@ -16,7 +18,9 @@ from pipeline.sim import JointState, Simulator
 from pipeline.sim.base import actuator_demand
 from pipeline.tasks import StepContext, Task
 from randomization import PARAM_FIELDS, DomainRandomization
+from randomization.profiles import LoopTerms
 
+NO_LOOP_TERMS = LoopTerms()
 MAX_JOINT_SPEED = 1e3
 """rad/s or m/s beyond which a state counts as diverged."""
 
@@ -47,16 +51,15 @@ class TaskEnv:
         sim: Simulator,
         randomization: DomainRandomization,
         seed: int,
-        quantization: float = 0.0,
-        jitter_substeps: int = 0,
+        loop: LoopTerms = NO_LOOP_TERMS,
     ):
-        """``quantization``: encoder resolution of measured joint positions (0 = exact);
-        ``jitter_substeps``: each control step lasts decimation +- up to this many physics steps."""
-        self.task, self.sim, self.dr = task, sim, randomization
+        """``randomization``: what each reset draws (physics through ``sim.set_params``, latency,
+        noise and bias scales, pushes). ``loop``: a fixed world's control-loop terms (latency,
+        jitter, noise, bias, quantisation), added on top of the draws; none by default."""
+        self.task, self.sim, self.dr, self.loop = task, sim, randomization, loop
         self.robot = task.robot
         self.contract = task.contract()
         self.n = sim.num_envs
-        self.quantization, self.jitter = quantization, jitter_substeps
         # Separate streams, so that episodes pair across domains: the same seed gives the same
         # starts, goals and noise draws whatever the domain's parameters consume.
         world, start, noise, push = np.random.SeedSequence(seed).spawn(4)
@@ -65,7 +68,7 @@ class TaskEnv:
         self.rng_noise = np.random.default_rng(noise)
         self.rng_push = np.random.default_rng(push)
         n, na = self.n, self.contract.num_actions
-        self.max_latency = int(randomization.action_latency_steps.high)
+        self.max_latency = int(randomization.action_latency_steps.high) + int(loop.latency_steps)
         self._actions = np.zeros((n, self.max_latency + 1, na))
         self.latency = np.zeros(n, dtype=np.int64)
         self.obs_bias = np.zeros((n, self.contract.obs_dim))
@@ -88,8 +91,9 @@ class TaskEnv:
 
     def observe(self) -> tuple[np.ndarray, np.ndarray]:
         ctx = self._ctx()
-        if self.quantization > 0:
-            measured = np.round(self.state.joint_pos / self.quantization) * self.quantization
+        resolution = self.loop.quantization
+        if resolution > 0:
+            measured = np.round(self.state.joint_pos / resolution) * resolution
             ctx = StepContext(JointState(measured, self.state.joint_vel), self.goal, self.last_action)
         terms = self.task.terms(ctx)
         clean = self.contract.assemble(terms)
@@ -110,9 +114,10 @@ class TaskEnv:
         k, dr = len(ids), self.dr
         # Fixed draw order per stream: same seed, same episodes.
         self.sim.set_params(dr.sample_params(self.robot, k, self.rng_world), ids)
-        self.latency[ids] = dr.sample_latency(k, self.rng_world)
-        self.noise_scale[ids] = dr.obs_noise_scale.sample(self.rng_world, k)
-        bias_scale = dr.obs_bias_scale.sample(self.rng_world, k)
+        loop = self.loop
+        self.latency[ids] = dr.sample_latency(k, self.rng_world) + int(loop.latency_steps)
+        self.noise_scale[ids] = dr.obs_noise_scale.sample(self.rng_world, k) + loop.noise_scale
+        bias_scale = dr.obs_bias_scale.sample(self.rng_world, k) + loop.bias_scale
         signs = self.rng_noise.uniform(-1.0, 1.0, (k, self.contract.obs_dim))
         self.obs_bias[ids] = signs * bias_scale[:, None] * self.contract.noise_std()
         start, goal = self.task.sample_start(k, self.rng_start)
@@ -156,9 +161,10 @@ class TaskEnv:
         command = self.contract.command(delayed)
         self.saturated = self._saturated(command)
         substeps = self.robot.decimation
-        if self.jitter:
+        jitter = self.loop.jitter_substeps
+        if jitter:
             # One draw per control step for all environments: the batch steps them together.
-            substeps = max(1, substeps + int(self.rng_push.integers(-self.jitter, self.jitter + 1)))
+            substeps = max(1, substeps + int(self.rng_push.integers(-jitter, jitter + 1)))
         self.sim.step(command, substeps)
         self.state = self.sim.state()
         diverged = ~np.all(np.isfinite(self.state.joint_pos), axis=1) | ~np.all(

@@ -12,6 +12,7 @@ import xml.etree.ElementTree as ET
 import mujoco
 
 from robots.model import Robot
+from robots.urdf import RobotError
 
 # fusestatic=false keeps every URDF link a body, so per-link parameters reach the link they name
 # (MuJoCo's URDF default fuses fixed-jointed links into their parent). inertiafromgeom=false: the
@@ -33,8 +34,6 @@ def build_spec(robot: Robot) -> mujoco.MjSpec:
     try:
         spec = mujoco.MjSpec.from_string(ET.tostring(root, encoding="unicode"))
     except ValueError as exc:
-        from robots.urdf import RobotError
-
         raise RobotError(f"{robot.name}: MuJoCo cannot load the URDF ({str(exc).splitlines()[0]})") from None
     spec.modelname = robot.name
     spec.option.timestep = robot.timestep_s
@@ -92,6 +91,4 @@ def build_model(robot: Robot) -> mujoco.MjModel:
     try:
         return build_spec(robot).compile()
     except ValueError as exc:
-        from robots.urdf import RobotError
-
         raise RobotError(f"{robot.name}: MuJoCo cannot compile the model ({str(exc).splitlines()[0]})") from None

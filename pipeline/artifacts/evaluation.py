@@ -1,0 +1,250 @@
+"""The evaluate stage's files: ``summary.json``, ``episodes.parquet``, ``trajectories.parquet`` and
+``parity.json`` of an evaluation folder (``robot.urdf`` is a copy; ``manifest.json`` is provenance).
+
+Scores are normalised per episode: 0 = the zero-action policy on the same episode, 1 = the
+per-step reward maximum at every step. Gaps are source minus target scores.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from pipeline.artifacts.core import (
+    BOOL,
+    ESTIMATE,
+    INT,
+    NUMBER,
+    STR,
+    ListOf,
+    MappingOf,
+    Nested,
+    Nullable,
+    Record,
+    key,
+    read_object,
+    read_record,
+    read_table,
+    record,
+    write_record,
+    write_table,
+)
+from pipeline.artifacts.names import experiment_name
+from pipeline.metrics import Estimate
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+EVALUATION_SUMMARY = "summary.json"
+EPISODES = "episodes.parquet"
+TRAJECTORIES = "trajectories.parquet"
+PARITY = "parity.json"
+MANIFEST = "manifest.json"
+
+EPISODE_COLUMNS = (
+    "domain",
+    "backend",
+    "profile",
+    "parameter",
+    "severity",
+    "parameters",
+    "episode",
+    "seed",
+    "return",
+    "normalised_score",
+    "success",
+    "length",
+    "termination",
+    "torque_saturation",
+    "action_smoothness",
+)
+"""Columns of ``episodes.parquet``, one row per episode and domain: the domain, its backend, the
+reality profile ('' if none), the robustness-sweep parameter and severity ('' and NaN outside a
+sweep), the profile's parameters as JSON, the episode index (episodes pair across domains by it),
+the evaluation seed, the return, the normalised score, success, length in control steps, the
+termination reason, the fraction of steps at the torque limit and the mean squared action change."""
+
+TRAJECTORY_COLUMNS = ("domain", "backend", "episode", "step", "time_s", "reward")
+"""Leading columns of ``trajectories.parquet``, one row per (domain, episode, control step); then one
+:func:`joint_position_column` per joint (rad or m) and one :func:`action_column` per actuated joint
+(normalised action)."""
+JOINT_POSITION_PREFIX = "q/"
+ACTION_PREFIX = "a/"
+
+
+def joint_position_column(joint: str) -> str:
+    return f"{JOINT_POSITION_PREFIX}{joint}"
+
+
+def action_column(joint: str) -> str:
+    return f"{ACTION_PREFIX}{joint}"
+
+
+@record
+class SuccessDrop(Record):
+    """Source and target success rates (Wilson intervals) and their paired difference."""
+
+    source: Estimate = key(ESTIMATE)
+    """Source success rate (0 to 1)."""
+    target: Estimate = key(ESTIMATE)
+    """Target success rate (0 to 1)."""
+    drop: Estimate = key(ESTIMATE)
+    """Source minus target success rate, paired-bootstrap CI."""
+
+
+@record
+class SourceSummary(Record):
+    """The source domain's own numbers."""
+
+    domain: str = key(STR)
+    """Its name (:data:`pipeline.artifacts.SOURCE_DOMAIN`)."""
+    mean_score: Estimate = key(ESTIMATE)
+    """Mean normalised score, bootstrap CI."""
+    success: Estimate = key(ESTIMATE)
+    """Success rate (0 to 1), Wilson interval."""
+
+
+@record
+class TargetSummary(Record):
+    """One target domain against the source, over paired episodes."""
+
+    episodes: int = key(INT)
+    """Episodes in this target (the same count as the source: they pair by index)."""
+    mean_score: Estimate = key(ESTIMATE)
+    """Mean normalised score in the target, bootstrap CI."""
+    success: Estimate = key(ESTIMATE)
+    """Success rate in the target (0 to 1), Wilson interval."""
+    gap: Estimate = key(ESTIMATE)
+    """Transfer gap: mean source minus mean target normalised score, paired-bootstrap CI."""
+    ratio: Estimate = key(ESTIMATE)
+    """Mean target over mean source score (1: nothing lost), paired-bootstrap CI."""
+    success_drop: SuccessDrop = key(Nested(SuccessDrop))
+    """Success in the source and the target and their difference."""
+    diverged: int = key(INT)
+    """Target episodes whose simulation diverged."""
+    terminations: dict[str, int] = key(MappingOf(INT))
+    """Episodes per termination reason, most frequent first."""
+
+
+@record
+class RobustnessCurve(Record):
+    """Mean score in the reality proxy as one parameter grows from nominal."""
+
+    severities: tuple[float, ...] = key(ListOf(NUMBER))
+    """The parameter's values, nominal first (in the parameter's own unit)."""
+    mean_scores: tuple[float, ...] = key(ListOf(NUMBER))
+    """Mean normalised score at each severity."""
+    auc: float = key(NUMBER)
+    """Area under the curve over severities rescaled to [0, 1] (the mean score over the grid)."""
+    breaking_point: float | None = key(Nullable(NUMBER))
+    """The first severity whose score falls below BREAKING_FRACTION x nominal (null: none)."""
+    nominal_score: float = key(NUMBER)
+    """The score at the first (nominal) severity."""
+
+
+@record
+class EvaluationSummary(Record):
+    """``<eval>/summary.json``: one policy in every target domain."""
+
+    SCHEMA_VERSION = 1
+
+    experiment: str | None = key(STR, optional=True)
+    """The experiment's name (absent in outputs evaluated before the gate existed): see :attr:`name`."""
+    policy: str = key(STR)
+    """The policy folder evaluated, as the evaluate stage was given it."""
+    task: str = key(STR)
+    robot: str = key(STR)
+    episodes: int = key(INT)
+    """Paired episodes per target domain."""
+    seed: int = key(INT)
+    """Evaluation seed: the same seed gives the same initial states, goals and noise draws."""
+    source: SourceSummary = key(Nested(SourceSummary))
+    targets: dict[str, TargetSummary] = key(MappingOf(Nested(TargetSummary)))
+    """Per target domain (mujoco-dr, pybullet, proxy-<profile>, ...), in evaluation order."""
+    robustness: dict[str, RobustnessCurve] = key(MappingOf(Nested(RobustnessCurve)))
+    """Per swept parameter ({} when evaluated without sweeps)."""
+    replay_rms: dict[str, float] = key(MappingOf(NUMBER))
+    """Per backend: RMS joint-position difference (rad or m) from MuJoCo when one recorded action
+    sequence is replayed open loop."""
+    parity_passed: bool | None = key(BOOL, optional=True)
+    """Whether the backend parity table (parity.json) passed (absent in older outputs)."""
+
+    @property
+    def name(self) -> str:
+        """The experiment's name, or the task when none was recorded."""
+        return experiment_name(self.experiment, self.task)
+
+
+@record
+class ParityRow(Record):
+    """One check of the backend parity table."""
+
+    condition: str = key(STR)
+    """The parameters the engines ran with (nominal or a perturbation)."""
+    check: str = key(STR)
+    """What was compared: accelerations or a rollout."""
+    pair: tuple[str, ...] = key(ListOf(STR))
+    """The two backends compared."""
+    error: float = key(NUMBER)
+    """Relative acceleration error, or the largest rollout joint-position difference (rad or m)."""
+    tolerance: float = key(NUMBER)
+    """The error it must stay below, in the same unit."""
+    passed: bool = key(BOOL)
+    dropped: tuple[str, ...] = key(ListOf(STR))
+    """Parameters a backend cannot express, left out of this check."""
+    note: str = key(STR)
+
+
+@record
+class ParityRecord(Record):
+    """``<eval>/parity.json`` (and ``parity --json``): the backend parity table of a robot."""
+
+    robot: str = key(STR)
+    passed: bool = key(BOOL)
+    """Every row passed."""
+    rows: tuple[ParityRow, ...] = key(ListOf(Nested(ParityRow)))
+
+
+def read_evaluation_summary(eval_dir: Path) -> EvaluationSummary:
+    return read_record(EvaluationSummary, Path(eval_dir) / EVALUATION_SUMMARY)
+
+
+def read_episodes(eval_dir: Path) -> pd.DataFrame:
+    return read_table(Path(eval_dir) / EPISODES, EPISODE_COLUMNS)
+
+
+def read_trajectories(eval_dir: Path, required: bool = True) -> pd.DataFrame | None:
+    return read_table(Path(eval_dir) / TRAJECTORIES, TRAJECTORY_COLUMNS, required)
+
+
+def read_parity(eval_dir: Path, required: bool = True) -> ParityRecord | None:
+    return read_record(ParityRecord, Path(eval_dir) / PARITY, required)
+
+
+def read_manifest(folder: Path, required: bool = True) -> dict | None:
+    """Any stage's ``manifest.json``, verbatim (see :func:`pipeline.artifacts.write_manifest`)."""
+    return read_object(Path(folder) / MANIFEST, required)
+
+
+def write_parity(path: Path, parity: ParityRecord | Mapping) -> None:
+    """A parity table as JSON at ``path`` (``parity.json`` of an evaluation, or ``parity --json``)."""
+    if not isinstance(parity, ParityRecord):
+        parity = ParityRecord.from_dict(dict(parity), path)
+    write_record(path, parity, indent=2)
+
+
+def write_evaluation(
+    out_dir: Path,
+    summary: EvaluationSummary,
+    episodes: pd.DataFrame,
+    trajectories: pd.DataFrame,
+    parity: ParityRecord | Mapping,
+) -> None:
+    """The evaluate stage's numbers into ``out_dir`` (its temporary folder): ``episodes.parquet``,
+    ``trajectories.parquet``, ``parity.json`` and, last, ``summary.json``."""
+    out_dir = Path(out_dir)
+    write_table(out_dir / EPISODES, episodes, EPISODE_COLUMNS)
+    write_table(out_dir / TRAJECTORIES, trajectories, TRAJECTORY_COLUMNS)
+    write_parity(out_dir / PARITY, parity)
+    write_record(out_dir / EVALUATION_SUMMARY, summary, indent=2)

@@ -1,0 +1,134 @@
+"""The sweep stage's files: ``cells/<cell>/cell.json`` per cell, and the aggregate ``summary.json``
+and ``episodes.parquet`` of a sweep folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from pipeline.artifacts.core import (
+    ESTIMATE,
+    INT,
+    NUMBER,
+    STR,
+    STR_OR_NUMBER,
+    Choice,
+    ListOf,
+    MappingOf,
+    Nested,
+    Record,
+    key,
+    read_record,
+    read_table,
+    record,
+    write_record,
+    write_table,
+)
+from pipeline.artifacts.evaluation import EPISODE_COLUMNS
+from pipeline.artifacts.training import TrainSummary
+from pipeline.metrics import Estimate
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+CELL_RECORD = "cell.json"
+SWEEP_SUMMARY = "summary.json"
+SWEEP_EPISODES = "episodes.parquet"
+CELL_STATUSES = ("ok", "failed", "missing")
+
+SWEEP_EPISODE_COLUMNS = (*(c for c in EPISODE_COLUMNS if c != "seed"), "cell", "level", "seed")
+"""Columns of a sweep's ``episodes.parquet``: every finished cell's episodes with the cell's name,
+its DR level (as text) and its training seed in ``seed`` (the evaluation seed is dropped)."""
+
+
+@record
+class CellRecord(Record):
+    """``cells/<cell>/cell.json``, written last: the cell finished (``ok``) or failed, with its error.
+    A sweep summary lists the records without their tracebacks, and a cell that left no record as
+    ``missing`` (its name and status only)."""
+
+    cell: str = key(STR)
+    """The cell's name, ``<level>-seed<seed>``."""
+    level: str | float | None = key(STR_OR_NUMBER, optional=True)
+    """The DR level: a preset name, or a scale on the config's ranges."""
+    seed: int | None = key(INT, optional=True)
+    """The training seed."""
+    status: str = key(Choice(CELL_STATUSES))
+    """ok, failed or missing."""
+    train: TrainSummary | None = key(Nested(TrainSummary), optional=True)
+    """The cell's train summary (ok cells)."""
+    error: str | None = key(STR, optional=True)
+    """``<exception type>: <message>`` (failed cells)."""
+    traceback: str | None = key(STR, optional=True)
+    """The failure's traceback (failed cells, in cell.json only)."""
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+@record
+class LevelGap(Record):
+    """One target at one DR level, over the level's seeds."""
+
+    gap: Estimate = key(ESTIMATE)
+    """Mean source minus target score; the CI resamples seeds, then episode pairs within each."""
+    seeds: int = key(INT)
+    """Seeds (policies) with paired episodes in this target."""
+    target_success: Estimate = key(ESTIMATE)
+    """Success rate in the target over every episode of the level, Wilson interval."""
+
+
+@record
+class Correlation(Record):
+    """How well source scores rank the sweep's policies as one target does."""
+
+    policies: int = key(INT)
+    pearson: float = key(NUMBER)
+    """Pearson correlation of mean source and target scores (NaN with fewer than 2 policies or no spread)."""
+    spearman: float = key(NUMBER)
+    """Spearman rank correlation (SRCC)."""
+    mmrv: float = key(NUMBER)
+    """Mean maximum rank violation, in normalised score (0: the source ranks as the target does)."""
+    source_scores: dict[str, float] = key(MappingOf(NUMBER))
+    """Mean source score per cell."""
+    target_scores: dict[str, float] = key(MappingOf(NUMBER))
+    """Mean target score per cell."""
+
+
+@record
+class SweepSummary(Record):
+    """``<sweep>/summary.json``."""
+
+    SCHEMA_VERSION = 1
+
+    experiment: str = key(STR)
+    cells: tuple[CellRecord, ...] = key(ListOf(Nested(CellRecord)))
+    """Every cell of the grid, in grid order, without tracebacks."""
+    levels: dict[str, dict[str, LevelGap]] = key(MappingOf(MappingOf(Nested(LevelGap))))
+    """Per DR level (as text), per target."""
+    correlation: dict[str, Correlation] = key(MappingOf(Nested(Correlation)))
+    """Per target."""
+
+
+def read_cell(cell_dir: Path, required: bool = True) -> CellRecord | None:
+    return read_record(CellRecord, Path(cell_dir) / CELL_RECORD, required)
+
+
+def write_cell(cell_dir: Path, cell: CellRecord) -> None:
+    write_record(Path(cell_dir) / CELL_RECORD, cell, indent=2)
+
+
+def read_sweep_summary(sweep_dir: Path) -> SweepSummary:
+    return read_record(SweepSummary, Path(sweep_dir) / SWEEP_SUMMARY)
+
+
+def read_sweep_episodes(sweep_dir: Path, required: bool = True) -> pd.DataFrame | None:
+    return read_table(Path(sweep_dir) / SWEEP_EPISODES, SWEEP_EPISODE_COLUMNS, required)
+
+
+def write_sweep_aggregate(sweep_dir: Path, summary: SweepSummary, episodes: pd.DataFrame) -> None:
+    """The sweep's ``episodes.parquet`` then ``summary.json``, each replacing its predecessor in one
+    rename: a rerun never leaves half of one."""
+    write_table(Path(sweep_dir) / SWEEP_EPISODES, episodes, SWEEP_EPISODE_COLUMNS)
+    write_record(Path(sweep_dir) / SWEEP_SUMMARY, summary, indent=2, default=str)

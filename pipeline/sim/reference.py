@@ -1,0 +1,161 @@
+"""Reference rigid-body dynamics: one robot's Pinocchio model at one set of physical parameters.
+
+Parity needs torques and inertias that do not come from any of the backends it compares (test
+torques g(q) + M(q) u, tracking torques for rollouts, sliding masks, inertia-sized perturbations).
+``RigidBodyReference`` gives them in canonical joint order (``robot.joint_names``), and nothing
+about simulation: no state, no integrator, no actuators.
+
+``PinocchioModel`` is the one place that builds Pinocchio models for a robot; the Pinocchio
+simulator builds its per-environment models with it too. Traps handled here:
+- a URDF continuous joint has nq = 2 (cos, sin) and nv = 1 in Pinocchio, so canonical angles are
+  converted at the boundary and unwrapped against the previous angle;
+- inertias are perturbed on model copies, recomposed from the URDF's per-link inertials
+  (Pinocchio merges fixed-jointed links into their joint's body, so a link's own parameters must
+  be re-added, not scaled in the merged body);
+- ``aba`` uses ``model.armature`` but not ``model.damping`` or ``model.friction``: viscous damping
+  and Coulomb friction are joint torques added by the caller;
+- ``crba`` and ``computeMinverse`` fill the upper triangle only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from pipeline.sim.base import wrap_to_pi
+from randomization import ParamBatch, PhysicsParams
+from robots import Robot, RobotError
+
+
+def build_pinocchio_model(robot: Robot) -> pin.Model:
+    try:
+        return pin.buildModelFromXML(robot.urdf.physics_urdf)
+    except (RuntimeError, ValueError) as exc:
+        raise RobotError(f"{robot.name}: Pinocchio cannot load the URDF ({str(exc).splitlines()[0]})") from None
+
+
+class PinocchioModel:
+    """A robot's nominal Pinocchio model, the map between canonical joint vectors and Pinocchio's
+    configuration (q, length nq) and velocity (v, length nv) vectors, and models at given
+    physical parameters."""
+
+    def __init__(self, robot: Robot):
+        self.robot = robot
+        self.model = build_pinocchio_model(robot)
+        """The nominal model, as Pinocchio reads the URDF (never modified)."""
+        m = self.model
+        self.joint_ids = [m.getJointId(n) for n in robot.joint_names]
+        self.q_idx = np.array([m.idx_qs[i] for i in self.joint_ids])
+        """Per canonical joint: its first index in q."""
+        self.v_idx = np.array([m.idx_vs[i] for i in self.joint_ids])
+        """Per canonical joint: its index in v ("v-order")."""
+        self.continuous = np.array([m.nqs[i] == 2 for i in self.joint_ids])
+        """Per canonical joint: a continuous joint, (cos, sin) in q."""
+        # Each massive moving link: the joint it rides on and its placement in that joint's frame.
+        self.link_frames: list[tuple[int, pin.SE3]] = []
+        for name in robot.link_names:
+            frame = m.frames[m.getFrameId(name, pin.FrameType.BODY)]
+            self.link_frames.append((frame.parentJoint, frame.placement))
+
+    def to_pin_q(self, joint_pos: np.ndarray) -> np.ndarray:
+        """Pinocchio configuration (nq,) of canonical joint positions (J,)."""
+        q = pin.neutral(self.model)
+        for k, (iq, cont) in enumerate(zip(self.q_idx, self.continuous, strict=True)):
+            if cont:
+                q[iq], q[iq + 1] = np.cos(joint_pos[k]), np.sin(joint_pos[k])
+            else:
+                q[iq] = joint_pos[k]
+        return q
+
+    def from_pin_q(self, q: np.ndarray, previous: np.ndarray) -> np.ndarray:
+        """Canonical joint positions (J,) of a configuration; continuous angles unwrapped against
+        ``previous`` (J,)."""
+        out = q[self.q_idx].copy()
+        c = self.continuous
+        if c.any():
+            angle = np.arctan2(q[self.q_idx[c] + 1], q[self.q_idx[c]])
+            out[c] = previous[c] + wrap_to_pi(angle - previous[c])
+        return out
+
+    def to_pin_v(self, joint_vel: np.ndarray) -> np.ndarray:
+        """A v-order vector (nv,) of canonical joint values (J,): velocities, accelerations, torques."""
+        v = np.zeros(self.model.nv)
+        v[self.v_idx] = joint_vel
+        return v
+
+    def compose(
+        self, mass_kg: np.ndarray, com_m: np.ndarray, inertia_kgm2: np.ndarray, armature: np.ndarray
+    ) -> pin.Model:
+        """A copy of the nominal model with each joint body recomposed from its links' inertials
+        (mass (L,), COM (L, 3) and rotational inertia about the COM (L, 3, 3), link frames, in
+        ``robot.link_names`` order) and the joints' armature (J,)."""
+        model = self.model.copy()
+        composed = {jid: pin.Inertia.Zero() for jid, _ in self.link_frames}
+        for li, (jid, placement) in enumerate(self.link_frames):
+            composed[jid] = composed[jid] + placement.act(pin.Inertia(mass_kg[li], com_m[li], inertia_kgm2[li]))
+        for jid, value in composed.items():
+            model.inertias[jid] = value
+        model.armature[self.v_idx] = armature
+        return model
+
+    def rnea(
+        self, model: pin.Model, data: pin.Data, joint_pos: np.ndarray, joint_vel: np.ndarray, joint_acc: np.ndarray
+    ) -> np.ndarray:
+        """Rigid-body joint torques (J,) (no damping, no friction) for canonical vectors."""
+        q, v, a = self.to_pin_q(joint_pos), self.to_pin_v(joint_vel), self.to_pin_v(joint_acc)
+        return pin.rnea(model, data, q, v, a)[self.v_idx]
+
+    def joint_inertia(self, model: pin.Model, data: pin.Data, joint_pos: np.ndarray) -> np.ndarray:
+        """Joint-space inertia matrix (J, J) at canonical positions, armature included."""
+        mass = pin.crba(model, data, self.to_pin_q(joint_pos))
+        mass = np.triu(mass) + np.triu(mass, 1).T  # Pinocchio fills the upper triangle only
+        return mass[np.ix_(self.v_idx, self.v_idx)]
+
+
+class RigidBodyReference:
+    """Rigid-body dynamics of ``robot`` at physical parameters ``params`` (relative to nominal),
+    with the joints' viscous damping D and sliding Coulomb friction F, canonical joint order.
+
+    Friction is the sliding law -F sign(v) throughout (set-valued at rest, where it gives 0):
+    the reference answers "what torque gives this motion", not how an engine resolves sticking.
+    """
+
+    def __init__(self, robot: Robot, params: PhysicsParams | None = None):
+        self.robot = robot
+        self.params = ParamBatch.from_params(robot, params if params is not None else PhysicsParams(), 1)
+        """The resolved parameters (one row)."""
+        self.params.validate(robot)
+        self.layout = PinocchioModel(robot)
+        r, p = robot, self.params
+        self.model = self.layout.compose(
+            p.link_mass_kg(r)[0], p.link_com_m(r)[0], p.link_inertia_kgm2(r)[0], p.joint_armature(r)[0]
+        )
+        self.data = self.model.createData()
+        self.joint_damping = self.params.joint_damping(robot)[0]
+        """(J,) N·m·s/rad or N·s/m."""
+        self.joint_friction = self.params.joint_friction(robot)[0]
+        """(J,) Coulomb friction level, N·m or N."""
+
+    def inverse_dynamics(self, joint_pos: np.ndarray, joint_vel: np.ndarray, joint_acc: np.ndarray) -> np.ndarray:
+        """Joint torques (J,) that produce ``joint_acc`` at the state: rnea + D v + F sign(v)."""
+        tau = self.layout.rnea(self.model, self.data, joint_pos, joint_vel, joint_acc)
+        return tau + self.joint_damping * joint_vel + self.joint_friction * np.sign(joint_vel)
+
+    def gravity_torque(self, joint_pos: np.ndarray) -> np.ndarray:
+        """Joint torques (J,) that hold ``joint_pos`` at rest, g(q)."""
+        zero = np.zeros(self.robot.n_joints)
+        return self.inverse_dynamics(joint_pos, zero, zero)
+
+    def joint_inertia(self, joint_pos: np.ndarray) -> np.ndarray:
+        """Joint-space inertia matrix M(q) (J, J), armature included."""
+        return self.layout.joint_inertia(self.model, self.data, joint_pos)
+
+    def forward_dynamics(self, joint_pos: np.ndarray, joint_vel: np.ndarray, joint_torque: np.ndarray) -> np.ndarray:
+        """Joint accelerations (J,) under joint torques (J,): M^-1 (tau - bias - D v - F sign(v)),
+        the inverse of ``inverse_dynamics``."""
+        lay = self.layout
+        v = lay.to_pin_v(joint_vel)
+        total = lay.to_pin_v(joint_torque) - lay.to_pin_v(self.joint_damping) * v
+        if self.joint_friction.any():  # frictionless: not even a -0.0 term, the simulator's own sum
+            total = total - lay.to_pin_v(self.joint_friction) * np.sign(v)
+        return pin.aba(self.model, self.data, lay.to_pin_q(joint_pos), v, total)[lay.v_idx]

@@ -1,0 +1,141 @@
+"""Report stage: evaluate and sweep outputs in, one self-contained ``index.html`` out (plus a Rerun
+recording of paired episodes in every backend).
+
+Reads files only, through :mod:`pipeline.artifacts`: it imports neither torch nor any simulator, so
+a report can be rebuilt anywhere from the output folders alone (a test checks the imports in a
+subprocess). Against committed baselines it applies the regression gate (:mod:`pipeline.gate`).
+
+    OUT/index.html      the report (plotly inlined: opens offline from disk)
+    OUT/recording.rrd   the first policy's paired episodes, every domain side by side
+    OUT/report.json     the headline rows, for scripts
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+from pipeline.artifacts import BASELINES_DIR, atomic_output, baseline_path, read_baseline
+from pipeline.gate import GateResult, compare
+from pipeline.metrics import BREAKING_FRACTION
+from reports import figures, tables
+from reports.inputs import Evaluation, ReportError, ReportInput, load_input
+from reports.render import figure_json, render
+
+TRAJECTORY_EPISODE = 0
+RECORDING = "recording.rrd"
+
+
+def _gates(inputs: list[ReportInput], baselines_dir: Path | None) -> tuple[dict[str, GateResult], dict[str, str]]:
+    """Each evaluated experiment against its committed baseline, where one exists and pairs with it."""
+    gates, paths = {}, {}
+    if baselines_dir is None:
+        return gates, paths
+    for report_input in inputs:
+        path = baseline_path(baselines_dir, report_input.name)
+        if report_input.kind != "evaluate" or not path.is_file():
+            continue
+        evaluation = report_input.evaluations[0]
+        try:
+            baseline = read_baseline(path)
+            gates[report_input.name] = compare(
+                baseline, evaluation.summary, evaluation.episodes, origin=report_input.path
+            )
+        except ValueError as exc:  # a malformed baseline, unpaired episode counts: say so instead of a pass or fail
+            print(f"note: baseline {path} not applied: {exc}")
+            continue
+        paths[report_input.name] = str(path)
+    return gates, paths
+
+
+def _figures(loaded: list[ReportInput], evaluations: list[Evaluation], traced: Evaluation | None) -> dict:
+    """The report's figures by section; a section without data has none."""
+    rows, domains, values = tables.gap_matrix(loaded)
+    figs = {"gaps": figures.gap_heatmap(rows, domains, values, "policy / DR level")}
+    sweep = next((i for i in loaded if i.kind == "sweep"), None)
+    optional = {
+        "robustness": figures.robustness(evaluations),
+        "training": figures.training(evaluations),
+        "correlation": figures.correlation(sweep) if sweep else None,
+    }
+    if traced is not None:
+        optional["trajectories"] = figures.trajectories(traced, TRAJECTORY_EPISODE)
+    figs.update({k: v for k, v in optional.items() if v is not None})
+    return figs
+
+
+def _recording(traced: Evaluation | None, folder: Path) -> str:
+    """Write the Rerun recording of ``traced`` into ``folder``; its file name, or '' when there is none."""
+    if traced is None:
+        return ""
+    from reports.recording import write_recording
+
+    try:
+        write_recording(traced.eval_dir, folder / RECORDING)
+    except ValueError as exc:  # e.g. a user URDF whose meshes cannot be found: the report still stands
+        print(f"note: no recording: {exc}")
+        return ""
+    return RECORDING
+
+
+def _page(inputs: list[Path], loaded: list[ReportInput], traced: Evaluation | None, gates: dict, **context) -> str:
+    """index.html; ``context``: the headline, the gates' baseline paths and the recording's name."""
+    evaluations = [e for i in loaded for e in i.evaluations]
+    parity, parity_path = tables.parity_rows(evaluations)
+    episodes = tables.episode_records(evaluations)
+    figs = _figures(loaded, evaluations, traced)
+    return render(
+        "index.html.j2",
+        title=", ".join(dict.fromkeys(i.name for i in loaded)),
+        generated_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        input_paths=[str(p) for p in inputs],
+        has_sweep=any(i.kind == "sweep" for i in loaded),
+        failed_cells=[c.to_dict() for i in loaded for c in i.failed_cells],
+        parity_passed=parity["passed"] if parity else None,
+        verdict_rule=tables.VERDICT_RULE,
+        gates=gates,
+        figures={name: figure_json(fig) for name, fig in figs.items()},
+        breaking_fraction=BREAKING_FRACTION,
+        parity=parity,
+        parity_path=parity_path,
+        trajectory_episode=TRAJECTORY_EPISODE,
+        trajectory_policy=traced.label if traced else "",
+        episodes=episodes,
+        episode_columns=tables.EPISODE_COLUMNS,
+        episode_domains=sorted({r["domain"] for r in episodes}),
+        provenance=tables.provenance(evaluations),
+        **context,
+    )
+
+
+def report(
+    inputs: list[Path],
+    out_dir: Path,
+    baselines_dir: Path | None = BASELINES_DIR,
+    recording: bool = True,
+) -> Path:
+    """Build the report of ``inputs`` (evaluate or sweep folders) into ``out_dir``; returns index.html."""
+    if not inputs:
+        raise ReportError("no input folder given")
+    loaded = [load_input(Path(p)) for p in inputs]
+    gates, gate_paths = _gates(loaded, baselines_dir)
+    headline = tables.headline(loaded, gates)
+    # The trajectories of the first policy that has them (an evaluate input before sweep cells).
+    traced = next((e for i in loaded for e in i.evaluations if e.trajectories is not None), None)
+    with atomic_output(Path(out_dir), replace=True) as tmp:
+        recording_name = _recording(traced, tmp) if recording else ""
+        html = _page(inputs, loaded, traced, gates, headline=headline, gate_paths=gate_paths, recording=recording_name)
+        (tmp / "index.html").write_text(html, encoding="utf-8")
+        (tmp / "report.json").write_text(
+            json.dumps(
+                {
+                    "inputs": [str(p) for p in inputs],
+                    "headline": [dataclasses.asdict(r) for r in headline],
+                    "gates": {k: g.passed for k, g in gates.items()},
+                },
+                indent=2,
+            )
+        )
+    return Path(out_dir) / "index.html"
