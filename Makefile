@@ -89,13 +89,18 @@ view: $(RUN)/report/index.html ## open EXP's recording in the Rerun viewer (the 
 	@$(if $(DISPLAY),,echo "no display: serving Rerun's web viewer at http://localhost:9090 (forward ports 9090 and 9876 from a remote machine; Ctrl-C stops it)")
 	$(VENV)/bin/rerun $(if $(DISPLAY),,--web-viewer) $(RUN)/report/recording.rrd
 
-# The CI regression gate: a small deterministic config per shipped robot (pipeline/configs/regress/),
+# The CI regression gate: a small deterministic config per gated robot (pipeline/configs/regress/),
 # trained, evaluated and compared with reports/baselines/<robot>-regress.json.
+# acrobot is not gated (it keeps its parity check through ROBOTS): its regress config reaches 0 %
+# source success, below its train.success_threshold, so `pipeline baseline` refuses it and a
+# baseline with a floor of 0 could never fail. Tracked by the acrobot-learning issue; add it back
+# here once its training reaches the threshold.
+REGRESS_ROBOTS := cartpole panda
 REGRESS := $(RUNS)/regress
 REGRESS_EVAL_ARGS := --episodes 50 --no-sweeps --seed 0
-REGRESS_EVALS := $(foreach r,$(ROBOTS),$(REGRESS)/$(r)/eval/summary.json)
+REGRESS_EVALS := $(foreach r,$(REGRESS_ROBOTS),$(REGRESS)/$(r)/eval/summary.json)
 # Pattern-rule outputs are intermediate to make, which would delete them after use: keep them.
-.SECONDARY: $(REGRESS_EVALS) $(foreach r,$(ROBOTS),$(REGRESS)/$(r)/policy/summary.json)
+.SECONDARY: $(REGRESS_EVALS) $(foreach r,$(REGRESS_ROBOTS),$(REGRESS)/$(r)/policy/summary.json)
 
 $(REGRESS)/%/policy/summary.json: pipeline/configs/regress/%.toml $(STAMP) $(TRAIN_CODE)
 	rm -rf $(REGRESS)/$*/policy
@@ -108,7 +113,7 @@ $(REGRESS)/%/eval/summary.json: $(REGRESS)/%/policy/summary.json $(EVAL_CODE)
 regress: $(REGRESS_EVALS) ## CI gate: fail when a transfer gap grew against reports/baselines (summary: runs/regress/summary.md)
 	$(PY) -m pipeline regress --eval $(dir $(REGRESS_EVALS)) --summary $(REGRESS)/summary.md
 
-baseline: $(REGRESS_EVALS) ## rewrite reports/baselines/*.json from the regression configs (commit them)
+baseline: $(REGRESS_EVALS) ## rewrite reports/baselines/*.json from the regression configs (refused below a config's success threshold; commit them)
 	$(PY) -m pipeline baseline --eval $(dir $(REGRESS_EVALS))
 
 bench-eval: $(RUNS)/cartpole/policy/summary.json ## benchmark: 100 paired cartpole episodes, proxy vs bare Pinocchio

@@ -92,7 +92,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         sweep_episodes=args.sweep_episodes,
         profiles_file=args.profiles,
         workers=args.workers,
+        allow_parity_failure=args.allow_parity_failure,
     )
+    if summary.get("parity_override"):
+        print("warning: backend parity FAILED; these gaps may measure the interface, not the physics", file=sys.stderr)
     source = summary["source"]["mean_score"]["value"]
     print(f"source (mujoco nominal): score {source:.2f}, success {summary['source']['success']['value']:.0%}")
     for name, t in summary["targets"].items():
@@ -144,11 +147,15 @@ def cmd_regress(args: argparse.Namespace) -> int:
     from pipeline.gate import format_markdown
     from pipeline.stages.regress import regress
 
-    results = regress(args.eval, args.baselines, delta=args.delta, summary_path=args.summary)
+    results = regress(
+        args.eval, args.baselines, delta=args.delta, summary_path=args.summary, allow_new_targets=args.allow_new_targets
+    )
     print(format_markdown(results))
     if not all(r.passed for r in results):
         failed = [r.experiment for r in results if not r.passed]
         print(f"regression gate FAILED: {', '.join(failed)}", file=sys.stderr)
+        for failure in (f for r in results for f in r.failures):
+            print(f"  {failure}", file=sys.stderr)
         return 1
     return 0
 
@@ -213,6 +220,11 @@ def _add_evaluate_parser(sub) -> None:
     p.add_argument("--no-sweeps", action="store_true", help="skip the per-parameter robustness sweeps")
     p.add_argument("--profiles", type=Path, metavar="FILE", help="TOML with extra [[profile]] reality profiles")
     p.add_argument("--workers", type=int, help="worker processes (default: one per core); results do not depend on it")
+    p.add_argument(
+        "--allow-parity-failure",
+        action="store_true",
+        help="report gaps even when backend parity fails (every row is flagged and the gate fails it)",
+    )
     p.set_defaults(func=cmd_evaluate)
 
 
@@ -266,11 +278,19 @@ def _add_regress_parser(sub) -> None:
         help=f"margin on the gap increase, normalised score (default {DELTA})",
     )
     p.add_argument("--summary", type=Path, metavar="FILE", help="also write the markdown summary here")
+    p.add_argument(
+        "--allow-new-targets",
+        action="store_true",
+        help="let a target that has no baseline yet pass with a note (default: it fails the gate)",
+    )
     p.set_defaults(func=cmd_regress)
 
 
 def _add_baseline_parser(sub) -> None:
-    p = sub.add_parser("baseline", help="rewrite the committed baselines from evaluate outputs")
+    p = sub.add_parser(
+        "baseline",
+        help="rewrite the committed baselines from evaluate outputs (refused below the policy's train.success_threshold)",
+    )
     p.add_argument("--eval", required=True, nargs="+", type=Path, metavar="DIR", help="evaluate output folder(s)")
     p.add_argument("--baselines", type=Path, default=BASELINES_DIR, metavar="DIR", help="default: reports/baselines")
     p.set_defaults(func=cmd_baseline)

@@ -84,8 +84,10 @@ class TrainConfig:
 class SweepConfig:
     levels: list = field(default_factory=lambda: ["none", "low", "medium"])
     """DR levels: preset names, or numbers that scale the config's own randomisation ranges."""
-    seeds: list = field(default_factory=lambda: [1, 2])
-    """Training seeds; each level is trained once per seed."""
+    seeds: list = field(default_factory=lambda: [1, 2, 3])
+    """Training seeds; each level is trained once per seed. A level's gap CI is over seeds and
+    episodes: one seed gives none, two give a very wide one (a t quantile with about 1 degree of
+    freedom when seeds dominate), so keep at least 3."""
     iterations: int = 0
     """Training iterations per cell (0: train.iterations)."""
     episodes: int = 50

@@ -17,8 +17,9 @@ import numpy as np
 from pipeline.sim import JointState, Simulator
 from pipeline.sim.base import actuator_demand
 from pipeline.tasks import StepContext, Task
-from randomization import PARAM_FIELDS, DomainRandomization
+from randomization import PARAM_FIELDS, DomainRandomization, ParamBatch
 from randomization.profiles import LoopTerms
+from randomization.streams import episode_rng, keyed_normal, keyed_uniform
 
 NO_LOOP_TERMS = LoopTerms()
 MAX_JOINT_SPEED = 1e3
@@ -60,14 +61,14 @@ class TaskEnv:
         self.robot = task.robot
         self.contract = task.contract()
         self.n = sim.num_envs
-        # Separate streams, so that episodes pair across domains: the same seed gives the same
-        # starts, goals and noise draws whatever the domain's parameters consume.
-        world, start, noise, push = np.random.SeedSequence(seed).spawn(4)
-        self.rng_world = np.random.default_rng(world)
-        self.rng_start = np.random.default_rng(start)
-        self.rng_noise = np.random.default_rng(noise)
-        self.rng_push = np.random.default_rng(push)
+        # Every draw is keyed by (stream, environment, episode[, step]) (randomization.streams), so
+        # episodes pair across domains: environment i's k-th episode gets the same starts, goals,
+        # parameters, noise, pushes and jitter in every domain, whatever the others did.
+        self.seed = int(seed)
         n, na = self.n, self.contract.num_actions
+        self.episode = np.full(n, -1, dtype=np.int64)
+        """Per environment: the index of its current episode (0 for the first)."""
+        self._envs = np.arange(n)
         self.max_latency = int(randomization.action_latency_steps.high) + int(loop.latency_steps)
         self._actions = np.zeros((n, self.max_latency + 1, na))
         self.latency = np.zeros(n, dtype=np.int64)
@@ -81,24 +82,58 @@ class TaskEnv:
         """Consecutive steps in the success condition, ending at the current step."""
         self.succeeded = np.zeros(n, dtype=bool)
         self._pushes = randomization.push_probability.high > 0 and randomization.push_force_n.high > 0
+        self._encoder = self._encoder_columns()
         self.state = sim.state()
         self.reset(np.arange(n))
 
     # --- observations
 
+    def _encoder_columns(self) -> slice | None:
+        """The observation columns of the task's joint-position reading (see Task.encoder_term)."""
+        if not self.task.encoder_term:
+            return None
+        start = 0
+        for t in self.contract.observation:
+            if t.name == self.task.encoder_term:
+                if t.size != self.robot.n_joints:
+                    raise ValueError(
+                        f"encoder term {t.name!r} has {t.size} values, the robot {self.robot.n_joints} joints"
+                    )
+                return slice(start, start + t.size)
+            start += t.size
+        raise ValueError(f"encoder term {self.task.encoder_term!r} is not an observation term of {self.task.name!r}")
+
     def _ctx(self) -> StepContext:
         return StepContext(self.state, self.goal, self.last_action)
 
+    def _keyed(self, draw, stream: str, size: int) -> np.ndarray:
+        """(N, size) per-step draws keyed by (stream, environment, episode, step within the episode)."""
+        return draw(self.seed, stream, self._envs, self.episode, self.step_count, size)
+
     def observe(self) -> tuple[np.ndarray, np.ndarray]:
-        ctx = self._ctx()
+        """(noisy actor observation, privileged critic observation) at the current state.
+
+        Sensor model: joint positions are quantised to the encoder resolution, then the encoder
+        term's noise and bias are added to them before any term is computed, so terms derived
+        from joint positions (a flange position) carry the same error; every other term gets its
+        own noise and bias added to its raw value."""
+        true_terms = self.task.terms(self._ctx())
+        clean = self.contract.assemble(true_terms)
+        noise = self._keyed(keyed_normal, "noise", self.contract.obs_dim)
+        perturbation = noise * self.contract.noise_std() * self.noise_scale[:, None] + self.obs_bias
+        measured = self.state.joint_pos
         resolution = self.loop.quantization
         if resolution > 0:
-            measured = np.round(self.state.joint_pos / resolution) * resolution
-            ctx = StepContext(JointState(measured, self.state.joint_vel), self.goal, self.last_action)
-        terms = self.task.terms(ctx)
-        clean = self.contract.assemble(terms)
-        noise = self.rng_noise.standard_normal(clean.shape) * self.contract.noise_std() * self.noise_scale[:, None]
-        noisy = self.contract.assemble(terms, noise + self.obs_bias)
+            measured = np.round(measured / resolution) * resolution
+        if self._encoder is not None:
+            measured = measured + perturbation[:, self._encoder]
+            perturbation[:, self._encoder] = 0.0
+        terms = true_terms
+        if measured is not self.state.joint_pos:
+            terms = self.task.terms(
+                StepContext(JointState(measured, self.state.joint_vel), self.goal, self.last_action)
+            )
+        noisy = self.contract.assemble(terms, perturbation)
         p = self.sim.params
         privileged = np.concatenate(
             [clean, *(getattr(p, f).reshape(self.n, -1) for f in PARAM_FIELDS), self.latency[:, None].astype(float)],
@@ -108,21 +143,32 @@ class TaskEnv:
 
     # --- episodes
 
+    def _draw_episode(self, env: int) -> tuple:
+        """One environment's next episode: parameters, latency, noise scale, bias, start and goal,
+        each from that (environment, episode)'s own generators, in a fixed order."""
+        dr, episode = self.dr, self.episode[env]
+        world = episode_rng(self.seed, "world", env, episode)
+        params = dr.sample_params(self.robot, 1, world)
+        latency = dr.sample_latency(1, world)[0] + int(self.loop.latency_steps)
+        noise_scale = dr.obs_noise_scale.sample(world, 1)[0] + self.loop.noise_scale
+        bias_scale = dr.obs_bias_scale.sample(world, 1)[0] + self.loop.bias_scale
+        bias = world.uniform(-1.0, 1.0, self.contract.obs_dim) * bias_scale * self.contract.noise_std()
+        start, goal = self.task.sample_start(1, episode_rng(self.seed, "start", env, episode))
+        return params, latency, noise_scale, bias, start, goal
+
     def reset(self, ids: np.ndarray) -> None:
         if len(ids) == 0:
             return
-        k, dr = len(ids), self.dr
-        # Fixed draw order per stream: same seed, same episodes.
-        self.sim.set_params(dr.sample_params(self.robot, k, self.rng_world), ids)
-        loop = self.loop
-        self.latency[ids] = dr.sample_latency(k, self.rng_world) + int(loop.latency_steps)
-        self.noise_scale[ids] = dr.obs_noise_scale.sample(self.rng_world, k) + loop.noise_scale
-        bias_scale = dr.obs_bias_scale.sample(self.rng_world, k) + loop.bias_scale
-        signs = self.rng_noise.uniform(-1.0, 1.0, (k, self.contract.obs_dim))
-        self.obs_bias[ids] = signs * bias_scale[:, None] * self.contract.noise_std()
-        start, goal = self.task.sample_start(k, self.rng_start)
+        self.episode[ids] += 1
+        draws = [self._draw_episode(int(i)) for i in ids]
+        params, latency, noise_scale, bias, starts, goals = zip(*draws, strict=True)
+        self.sim.set_params(ParamBatch.concatenate(params), ids)
+        self.latency[ids] = latency
+        self.noise_scale[ids] = noise_scale
+        self.obs_bias[ids] = np.stack(bias)
+        start = JointState(np.concatenate([s.joint_pos for s in starts]), np.concatenate([s.joint_vel for s in starts]))
         self.sim.reset(start, ids)
-        self.goal[ids] = goal
+        self.goal[ids] = np.concatenate(goals)
         self._actions[ids] = 0.0
         self.last_action[ids] = 0.0
         self.step_count[ids] = 0
@@ -132,17 +178,28 @@ class TaskEnv:
         self.state = self.sim.state()
 
     def _push(self) -> None:
-        dr, n = self.dr, self.n
-        forces = np.zeros((n, len(self.robot.link_names), 3))
-        rng = self.rng_push
-        hit = rng.uniform(size=n) < dr.push_probability.sample(rng, n)
+        dr, n, links = self.dr, self.n, len(self.robot.link_names)
+        forces = np.zeros((n, links, 3))
+        u = self._keyed(keyed_uniform, "push", 4)  # hit, probability, link, magnitude
+        probability = dr.push_probability.low + (dr.push_probability.high - dr.push_probability.low) * u[:, 1]
+        hit = u[:, 0] < probability
         if hit.any():
-            link = rng.integers(0, len(self.robot.link_names), size=n)
-            direction = rng.standard_normal((n, 3))
+            link = np.minimum((u[:, 2] * links).astype(np.int64), links - 1)
+            direction = self._keyed(keyed_normal, "push_direction", 3)
             direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-            magnitude = dr.push_force_n.sample(rng, n)
+            magnitude = dr.push_force_n.low + (dr.push_force_n.high - dr.push_force_n.low) * u[:, 3]
             forces[hit, link[hit]] = direction[hit] * magnitude[hit, None]
         self.sim.apply_link_forces(forces)
+
+    def _substeps(self) -> int | np.ndarray:
+        """Physics steps this control step lasts: the decimation, or per environment decimation +-
+        up to jitter_substeps (uniform over the integers, at least 1) under control-period jitter."""
+        jitter = int(self.loop.jitter_substeps)
+        if not jitter:
+            return self.robot.decimation
+        u = self._keyed(keyed_uniform, "jitter", 1)[:, 0]
+        offset = np.minimum((u * (2 * jitter + 1)).astype(np.int64), 2 * jitter) - jitter
+        return np.maximum(1, self.robot.decimation + offset)
 
     def _saturated(self, command: np.ndarray) -> np.ndarray:
         """(N, A) whether the actuator torque for this command, at the current state, is at its limit."""
@@ -160,12 +217,7 @@ class TaskEnv:
             self._push()
         command = self.contract.command(delayed)
         self.saturated = self._saturated(command)
-        substeps = self.robot.decimation
-        jitter = self.loop.jitter_substeps
-        if jitter:
-            # One draw per control step for all environments: the batch steps them together.
-            substeps = max(1, substeps + int(self.rng_push.integers(-jitter, jitter + 1)))
-        self.sim.step(command, substeps)
+        self.sim.step(command, self._substeps())
         self.state = self.sim.state()
         diverged = ~np.all(np.isfinite(self.state.joint_pos), axis=1) | ~np.all(
             np.abs(self.state.joint_vel) < MAX_JOINT_SPEED, axis=1

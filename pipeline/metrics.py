@@ -2,6 +2,11 @@
 
 Episodes are paired: episode i in the source and in a target share the initial state, goal and
 noise draws, so differences are taken per episode and resampled together (paired bootstrap).
+
+Across the policies of a sweep, episodes are *crossed*, not nested: every cell is evaluated with the
+same evaluation seed, so episode i is the same start for every policy. Intervals over policies and
+episodes (:func:`crossed_mean`) therefore treat both as random factors of one two-way design, and
+use t quantiles because a sweep has only a few seeds (``tests/analysis`` checks their coverage).
 """
 
 from __future__ import annotations
@@ -135,19 +140,97 @@ def success_drop(source: np.ndarray, target: np.ndarray, rng: np.random.Generato
     }
 
 
+def _rescaled(severities: np.ndarray) -> np.ndarray:
+    """Severities mapped to [0, 1] by their distance from the first (nominal) one: a decreasing
+    axis (torque limit 1.0 -> 0.4) rescales like an increasing one."""
+    span = abs(severities[-1] - severities[0])
+    return np.abs(severities - severities[0]) / span if span > 0 else np.zeros_like(severities)
+
+
+def _auc(x: np.ndarray, scores: np.ndarray) -> float:
+    return float(np.sum((x[1:] - x[:-1]) * (scores[1:] + scores[:-1]) / 2)) if len(x) > 1 else float(scores[0])
+
+
+def _breaking_index(means: np.ndarray) -> np.ndarray:
+    """Per row of ``means`` (..., points): the index of the first point whose mean falls below
+    BREAKING_FRACTION x the row's first (nominal) mean, or ``points`` when none does."""
+    below = means < BREAKING_FRACTION * means[..., :1]
+    return np.where(below.any(axis=-1), below.argmax(axis=-1), means.shape[-1])
+
+
 def robustness_summary(severities, scores) -> dict:
-    """Area under the score-vs-severity curve (severity rescaled to [0, 1], so the AUC is the mean
-    score over the grid) and the breaking point: the first severity whose mean score falls below
+    """The area under the score-vs-severity curve by the trapezoid rule, on the severity axis
+    rescaled to [0, 1] (distance from the nominal severity over the grid's span), so a curve that
+    keeps its score s everywhere has AUC s; on an uneven grid each point weighs by the width of its
+    trapezoids, not 1/points. And the breaking point: the first severity whose mean score falls below
     BREAKING_FRACTION x the nominal (first) score, or None."""
     severities = np.asarray(severities, float)
     scores = np.asarray(scores, float)
-    span = abs(severities[-1] - severities[0])
-    x = np.abs(severities - severities[0]) / span if span > 0 else np.zeros_like(severities)
-    auc = float(np.sum((x[1:] - x[:-1]) * (scores[1:] + scores[:-1]) / 2)) if len(x) > 1 else float(scores[0])
-    threshold = BREAKING_FRACTION * scores[0]
-    below = np.flatnonzero(scores < threshold)
-    breaking = float(severities[below[0]]) if below.size else None
-    return {"auc": auc, "breaking_point": breaking, "nominal_score": float(scores[0])}
+    below = int(_breaking_index(scores))
+    breaking = float(severities[below]) if below < len(scores) else None
+    return {"auc": _auc(_rescaled(severities), scores), "breaking_point": breaking, "nominal_score": float(scores[0])}
+
+
+def robustness_curve(
+    severities,
+    scores_per_point: list[np.ndarray],
+    rng: np.random.Generator,
+    samples: int = BOOTSTRAP_SAMPLES,
+    confidence: float = CONFIDENCE,
+) -> dict:
+    """A robustness curve with its uncertainty, from each point's per-episode normalised scores
+    (``scores_per_point[k]``: the episodes at ``severities[k]``, nominal first, in episode order).
+
+    Returns the keys of :class:`pipeline.artifacts.RobustnessCurve` (the evaluate stage writes this
+    dict as it is): ``severities``; ``mean_scores`` with percentile-bootstrap ``ci_low`` and
+    ``ci_high`` per point; ``auc`` and ``breaking_point`` as :func:`robustness_summary` gives them
+    on the means; ``breaking_point_ci``; ``nominal_score``.
+
+    The bootstrap resamples episodes. When every point has the same number of episodes they are the
+    same episodes (the evaluate stage pairs them by index: same start, same noise draws), so one
+    draw of episode indices serves every point and the pairing between the nominal point and the
+    others is kept; otherwise each point is resampled on its own. In each resample the breaking
+    point is found as on the observed means, and "no break within the grid" counts as one grid step
+    beyond the last severity, so the percentiles stay ordinal. ``breaking_point_ci`` holds
+    ``low`` and ``high`` (the 2.5 and 97.5 percentiles of the breaking severity; ``null``: beyond the
+    grid, i.e. that percentile of the resamples does not break at all) and ``no_break_fraction``
+    (the share of resamples that never break). ``low`` is the break closest to nominal.
+    """
+    severity_list = severities.tolist() if isinstance(severities, np.ndarray) else list(severities)
+    points = [np.asarray(p, float) for p in scores_per_point]
+    if len(points) != len(severity_list) or not points or any(p.ndim != 1 or p.size == 0 for p in points):
+        raise ValueError("robustness_curve needs one non-empty 1-D array of episode scores per severity")
+    means = np.array([p.mean() for p in points])
+    sizes = {p.size for p in points}
+    if len(sizes) == 1:  # paired episodes: one draw of indices for every point
+        idx = resample_indices(rng, sizes.pop(), samples)
+        boot = np.stack([p[idx].mean(axis=1) for p in points], axis=1)
+    else:
+        boot = np.stack([p[resample_indices(rng, p.size, samples)].mean(axis=1) for p in points], axis=1)
+    alpha = (1.0 - confidence) / 2.0
+    low, high = np.quantile(boot, alpha, axis=0), np.quantile(boot, 1.0 - alpha, axis=0)
+    # Percentiles of a discrete statistic (a grid index): take grid points, never interpolate.
+    breaks = _breaking_index(boot)
+    k_low, k_high = (int(np.quantile(breaks, q, method="inverted_cdf")) for q in (alpha, 1.0 - alpha))
+
+    def severity(k: int) -> float | None:
+        return float(severity_list[k]) if k < len(points) else None
+
+    summary = robustness_summary(severity_list, means)
+    return {
+        "severities": severity_list,
+        "mean_scores": means.tolist(),
+        "ci_low": low.tolist(),
+        "ci_high": high.tolist(),
+        "auc": summary["auc"],
+        "breaking_point": summary["breaking_point"],
+        "breaking_point_ci": {
+            "low": severity(k_low),
+            "high": severity(k_high),
+            "no_break_fraction": float(np.mean(breaks == len(points))),
+        },
+        "nominal_score": summary["nominal_score"],
+    }
 
 
 def replay_error(trajectory_a: np.ndarray, trajectory_b: np.ndarray) -> float:
@@ -159,57 +242,198 @@ def replay_error(trajectory_a: np.ndarray, trajectory_b: np.ndarray) -> float:
 
 
 def _ranks(x: np.ndarray) -> np.ndarray:
-    """Ranks starting at 1, ties given their average rank."""
+    """Ranks along the last axis starting at 1, ties given their average rank."""
     x = np.asarray(x, float)
-    order = np.argsort(x, kind="mergesort")
-    ranks = np.empty(len(x))
-    ranks[order] = np.arange(1, len(x) + 1)
-    for value in np.unique(x):
-        tied = x == value
-        ranks[tied] = ranks[tied].mean()
-    return ranks
+    less = (x[..., None, :] < x[..., :, None]).sum(axis=-1)
+    equal = (x[..., None, :] == x[..., :, None]).sum(axis=-1)
+    return less + (equal + 1) / 2.0
 
 
-def pearson(x, y) -> float:
+def _scalar(value: np.ndarray):
+    return float(value) if np.ndim(value) == 0 else value
+
+
+def pearson(x, y):
+    """Pearson correlation along the last axis (one per row of a batch of resamples); NaN with
+    fewer than 2 policies or no spread."""
     x, y = np.asarray(x, float), np.asarray(y, float)
-    if len(x) < 2 or np.std(x) == 0 or np.std(y) == 0:
-        return math.nan
-    return float(np.corrcoef(x, y)[0, 1])
+    if x.shape[-1] < 2:
+        return _scalar(np.full(x.shape[:-1], math.nan))
+    dx, dy = x - x.mean(axis=-1, keepdims=True), y - y.mean(axis=-1, keepdims=True)
+    sxx, syy = (dx * dx).sum(axis=-1), (dy * dy).sum(axis=-1)
+    # A spread of round-off alone (identical values) is no spread.
+    flat = (sxx <= 1e-24 * np.maximum(1.0, (x * x).sum(axis=-1))) | (
+        syy <= 1e-24 * np.maximum(1.0, (y * y).sum(axis=-1))
+    )
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = (dx * dy).sum(axis=-1) / np.sqrt(sxx * syy)
+    return _scalar(np.where(flat, math.nan, np.clip(r, -1.0, 1.0)))
 
 
-def spearman(x, y) -> float:
-    """Sim-to-target rank correlation (SRCC): Pearson correlation of the ranks."""
+def spearman(x, y):
+    """Sim-to-target rank correlation (SRCC): Pearson correlation of the (average) ranks."""
     return pearson(_ranks(x), _ranks(y))
 
 
-def mmrv(source, target) -> float:
-    """Mean maximum rank violation (Li et al., SIMPLER, 2024): for each policy i, the largest target
-    score difference |t_i - t_j| over the policies j that the source ranks the other way round,
-    averaged over policies. 0 = the source orders the policies exactly as the target does."""
+def mmrv(source, target):
+    """Mean maximum rank violation (Li et al., "Evaluating Real-World Robot Manipulation Policies
+    in Simulation" (SIMPLER), 2024): for each policy i, the largest target score difference
+    |t_i - t_j| over the policies j that the source orders differently, averaged over policies.
+    0 = the source orders the policies exactly as the target does. Along the last axis.
+
+    Ties follow SIMPLER's reference implementation (simpler-env/SimplerEnv,
+    ``simpler_env/utils/metrics.py``, ``mean_maximum_rank_violation``, commit 2cbc925): a pair
+    violates when ``(s_i > s_j) != (t_i > t_j)``, strict on both sides, so a pair tied in the source
+    but not in the target counts for the policy the target ranks higher (and a tie in the target
+    costs |t_i - t_j| = 0)."""
     s, t = np.asarray(source, float), np.asarray(target, float)
-    n = len(s)
-    if n < 2:
-        return math.nan
-    worst = np.zeros(n)
-    for i in range(n):
-        violated = (s[i] < s) != (t[i] < t)
-        if violated.any():
-            worst[i] = np.max(np.abs(t[i] - t)[violated])
-    return float(worst.mean())
+    if s.shape[-1] < 2:
+        return _scalar(np.full(s.shape[:-1], math.nan))
+    violated = (s[..., :, None] > s[..., None, :]) != (t[..., :, None] > t[..., None, :])
+    worst = np.where(violated, np.abs(t[..., :, None] - t[..., None, :]), 0.0).max(axis=-1)
+    return _scalar(worst.mean(axis=-1))
 
 
-def hierarchical_gap(
-    pairs: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator, samples: int = BOOTSTRAP_SAMPLES
+MIN_POLICIES_FOR_CI = 3
+"""Fewer policies give no interval over policies (two policies resample to one in half the draws)."""
+
+
+def policy_bootstrap(
+    source,
+    target,
+    statistic,
+    rng: np.random.Generator,
+    samples: int = BOOTSTRAP_SAMPLES,
+    confidence: float = CONFIDENCE,
 ) -> Estimate:
-    """Mean source-minus-target score over several policies (seeds), each with paired episodes.
-
-    The CI resamples policies, then episode pairs within each policy, so it carries the spread
-    across seeds as well as across episodes."""
-    gaps = [np.asarray(src, float) - np.asarray(tgt, float) for src, tgt in pairs]
-    value = float(np.mean([g.mean() for g in gaps]))
-    boot = np.empty(samples)
-    for b in range(samples):
-        picked = rng.integers(0, len(gaps), size=len(gaps))
-        boot[b] = np.mean([gaps[k][rng.integers(0, len(gaps[k]), size=len(gaps[k]))].mean() for k in picked])
-    low, high = _percentile_ci(boot, CONFIDENCE)
+    """``statistic(source, target)`` over policies (one mean score per policy in each), with a
+    percentile CI from resampling policies with replacement; ``statistic`` works along the last
+    axis (:func:`pearson`, :func:`spearman`, :func:`mmrv`). Resamples where it is undefined (no
+    spread left) are dropped; NaN bounds with fewer than MIN_POLICIES_FOR_CI policies."""
+    s, t = np.asarray(source, float), np.asarray(target, float)
+    value = float(statistic(s, t))
+    if s.size < MIN_POLICIES_FOR_CI:
+        return Estimate(value, math.nan, math.nan)
+    idx = resample_indices(rng, s.size, samples)
+    boot = np.asarray(statistic(s[idx], t[idx]), float)
+    finite = boot[np.isfinite(boot)]
+    low, high = _percentile_ci(finite, confidence) if finite.size else (math.nan, math.nan)
     return Estimate(value, low, high)
+
+
+def t_quantile(p: float, df: float) -> float:
+    """The p-quantile of Student's t with ``df`` degrees of freedom (df may be fractional; inf
+    gives the normal quantile). Pure Python: Newton's method on the CDF
+    (the regularised incomplete beta function), safeguarded by bisection."""
+    if not 0.0 < p < 1.0 or not df > 0:
+        raise ValueError(f"t_quantile needs 0 < p < 1 and df > 0, got p={p}, df={df}")
+    if p < 0.5:
+        return -t_quantile(1.0 - p, df)
+    if p == 0.5:
+        return 0.0
+    if math.isinf(df) or df > 1e7:
+        return _z(2 * p - 1)
+    if df == 1:
+        return math.tan(math.pi * (p - 0.5))
+    if df == 2:
+        return (2 * p - 1) / math.sqrt(2 * p * (1 - p))
+    lo, hi = 0.0, max(1.0, 2 * _z(2 * p - 1))
+    while _t_cdf(hi, df) < p:
+        lo, hi = hi, 2 * hi
+    t = (lo + hi) / 2
+    log_norm = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
+    for _ in range(100):
+        f = _t_cdf(t, df) - p
+        if abs(f) < 1e-14:
+            break
+        lo, hi = (t, hi) if f < 0 else (lo, t)
+        density = math.exp(log_norm - (df + 1) / 2 * math.log1p(t * t / df))
+        step = t - f / density
+        t = step if lo < step < hi else (lo + hi) / 2
+        if hi - lo < 1e-13 * max(1.0, t):
+            break
+    return t
+
+
+def _t_cdf(t: float, df: float) -> float:
+    """P(T <= t) for t >= 0."""
+    return 1.0 - 0.5 * _incomplete_beta(df / 2, 0.5, df / (df + t * t))
+
+
+def _incomplete_beta(a: float, b: float, x: float) -> float:
+    """The regularised incomplete beta function I_x(a, b), by its continued fraction (Lentz)."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    if x > (a + 1) / (a + b + 2):  # the fraction converges fast only below this: use the symmetry
+        return 1.0 - _incomplete_beta(b, a, 1.0 - x)
+    front = math.exp(math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x))
+    tiny = 1e-300
+    c, d = 1.0, 1.0 - (a + b) * x / (a + 1)
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    h = d
+    for m in range(1, 500):
+        for numerator in (
+            m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
+            -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1)),
+        ):
+            d = 1.0 + numerator * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + numerator / c
+            c = c if abs(c) > tiny else tiny
+            h *= c * d
+        if abs(c * d - 1.0) < 1e-16:
+            break
+    return front * h / a
+
+
+def crossed_interval(values, confidence: float = CONFIDENCE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mean, low, high) of the grand mean of ``values`` (..., policies, episodes): a crossed
+    design, every policy evaluated on the same episodes; vectorised over the leading axes.
+
+    The design is the two-way random-effects model without replication,
+    ``x_pe = mu + a_p + b_e + e_pe`` (policy effect a; episode effect b, shared by every policy
+    because the episodes are the same starts; their interaction e). The variance of the grand mean
+    is ``var(a)/P + var(b)/E + var(e)/(P E)``, estimated by ``(MS_p + MS_e) / (P E)`` from the two
+    main-effect mean squares (expectation: that variance plus ``var(e)/(P E)``, so slightly
+    conservative, and never negative as the unbiased ``MS_p + MS_e - MS_pe`` can be).
+
+    A sweep has few seeds, so the interval takes a t quantile, one per mean square with that mean
+    square's degrees of freedom (P - 1 for policies, E - 1 for episodes):
+    ``half^2 = (t_{P-1}^2 MS_p + t_{E-1}^2 MS_e) / (P E)``. It is the exact t interval when one
+    factor dominates (3 seeds: t = 4.30 where a normal or a percentile bootstrap takes 1.96, and a
+    bootstrap over 3 policies sees only 2/3 of their variance) and conservative between them. Why
+    not the usual alternatives, measured on this model with 3 seeds x 50 episodes: nested
+    resampling (seeds, then episodes within each seed, which misses the episode effect every seed
+    shares) covered 77-81 % for a nominal 95 %; a two-way percentile bootstrap 77 % when seeds
+    dominate; one Satterthwaite t 92.5 % in a balanced design. This interval: 95-98 %.
+    With fewer than 2 policies or 2 episodes the bounds are NaN: the spread is not estimable.
+    """
+    x = np.asarray(values, float)
+    n_p, n_e = x.shape[-2], x.shape[-1]
+    mean = x.mean(axis=(-2, -1))
+    if n_p < 2 or n_e < 2:
+        nan = np.full(mean.shape, math.nan)
+        return mean, nan, nan.copy()
+    ms_p = n_e * ((x.mean(axis=-1) - mean[..., None]) ** 2).sum(axis=-1) / (n_p - 1)
+    ms_e = n_p * ((x.mean(axis=-2) - mean[..., None]) ** 2).sum(axis=-1) / (n_e - 1)
+    q = 0.5 + confidence / 2
+    t_p, t_e = t_quantile(q, n_p - 1), t_quantile(q, n_e - 1)
+    half = np.sqrt((t_p**2 * ms_p + t_e**2 * ms_e) / (n_p * n_e))
+    return mean, mean - half, mean + half
+
+
+def crossed_mean(values, confidence: float = CONFIDENCE) -> Estimate:
+    """The grand mean of a (policies, episodes) table of crossed scores with its CI
+    (:func:`crossed_interval`)."""
+    mean, low, high = crossed_interval(np.asarray(values, float), confidence)
+    return Estimate(float(mean), float(low), float(high))
+
+
+def crossed_gap(source, target, confidence: float = CONFIDENCE) -> Estimate:
+    """Mean source-minus-target score over several policies (seeds) evaluated on the same episodes:
+    ``source`` and ``target`` are (policies, episodes), row p column e the score of policy p on
+    episode e, the same episode in every row. The CI treats policies and episodes as crossed random
+    factors (:func:`crossed_interval`), so it carries the spread across seeds and across episodes."""
+    return crossed_mean(np.asarray(source, float) - np.asarray(target, float), confidence)

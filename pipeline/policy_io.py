@@ -3,19 +3,24 @@ and the only thing an evaluator reads to drive the policy in another engine.
 
 Observation vector = concatenation, in contract order, of (raw term + noise + bias) * scale.
 Command = offset + scale * clip(action, -clip, clip): joint torques (torque robots) or PD
-position targets (PD robots), per actuated joint in contract order.
+position targets (PD robots), per actuated joint in contract order; PD targets are then clipped to
+the joints' position limits (``target_limits``), here and nowhere else, so that every engine that
+drives the policy commands the same targets.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-CONTRACT_VERSION = 1
+CONTRACT_VERSION = 2
+"""Version 2 added ``target_limits``: a version-1 policy was trained on PD targets outside the joint
+limits, which MuJoCo's soft limit alone absorbed."""
 
 
 class ContractError(ValueError):
@@ -48,6 +53,12 @@ class PolicyContract:
     action_scale: tuple[float, ...]
     action_offset: tuple[float, ...]
     action_clip: float
+    target_limits: tuple[tuple[float, float], ...]
+    """PD robots: per actuated joint, the (lower, upper) position limits (rad or m; infinite where
+    unlimited, null in policy.json) that targets are clipped to. A target past a limit only
+    pushes the joint into its end stop, which each engine resolves differently (MuJoCo's soft limit
+    yields, a rigid one does not): Panda reach targets reached 3.36 rad against a 3.07 limit.
+    Empty for torque robots (their commands are torques, clamped by the torque limit)."""
 
     @property
     def obs_dim(self) -> int:
@@ -79,8 +90,14 @@ class PolicyContract:
         return raw * self.scale()
 
     def command(self, action: np.ndarray) -> np.ndarray:
+        """(N, A) commands for (N, A) actions: offset + scale * clip(action), PD targets clipped to
+        ``target_limits``."""
         clipped = np.clip(action, -self.action_clip, self.action_clip)
-        return np.asarray(self.action_offset) + np.asarray(self.action_scale) * clipped
+        command = np.asarray(self.action_offset) + np.asarray(self.action_scale) * clipped
+        if self.target_limits:
+            lower, upper = np.asarray(self.target_limits, dtype=np.float64).T
+            command = np.clip(command, lower, upper)
+        return command
 
     def check_robot(self, robot) -> None:
         """Refuse a robot this policy was not made for, naming the mismatch."""
@@ -105,7 +122,9 @@ class PolicyContract:
         data = asdict(self)
         data["version"] = CONTRACT_VERSION
         data["obs_dim"] = self.obs_dim
-        return json.dumps(data, indent=2)
+        # JSON has no infinity: an unlimited side is null.
+        data["target_limits"] = [[v if math.isfinite(v) else None for v in pair] for pair in self.target_limits]
+        return json.dumps(data, indent=2, allow_nan=False)
 
     @classmethod
     def from_json(cls, text: str, where: str = "policy.json") -> PolicyContract:
@@ -113,8 +132,13 @@ class PolicyContract:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
             raise ContractError(f"{where}: not valid JSON ({exc})") from None
-        if not isinstance(data, dict) or data.get("version") != CONTRACT_VERSION:
-            raise ContractError(f"{where}: not a policy contract of version {CONTRACT_VERSION}")
+        if not isinstance(data, dict) or "version" not in data:
+            raise ContractError(f"{where}: not a policy contract (no version)")
+        if data["version"] != CONTRACT_VERSION:
+            raise ContractError(
+                f"{where}: policy contract version {data['version']!r}, this pipeline reads version "
+                f"{CONTRACT_VERSION} (version 2 clips PD targets to the joint limits): retrain the policy"
+            )
         try:
             obs_dim = data.pop("obs_dim")
             data.pop("version")
@@ -124,8 +148,9 @@ class PolicyContract:
             )
             for key in ("joint_names", "actuated", "default_pose", "action_scale", "action_offset"):
                 data[key] = tuple(data[key])
+            data["target_limits"] = tuple(_limit_pair(pair) for pair in data["target_limits"])
             contract = cls(**data)
-        except (KeyError, TypeError) as exc:
+        except (KeyError, TypeError, ValueError) as exc:
             raise ContractError(f"{where}: malformed contract ({exc})") from None
         if contract.obs_dim != obs_dim:
             raise ContractError(f"{where}: obs_dim {obs_dim} does not match its terms ({contract.obs_dim})")
@@ -140,6 +165,12 @@ class PolicyContract:
             return cls.from_json(path.read_text(), str(path))
         except FileNotFoundError:
             raise ContractError(f"{path}: no such policy contract") from None
+
+
+def _limit_pair(pair) -> tuple[float, float]:
+    """A (lower, upper) pair of policy.json's target_limits; null is unlimited."""
+    lower, upper = pair
+    return (-math.inf if lower is None else float(lower), math.inf if upper is None else float(upper))
 
 
 Policy = Callable[[np.ndarray], np.ndarray]

@@ -167,6 +167,11 @@ class ParamBatch:
         batch.validate(robot)
         return batch
 
+    @classmethod
+    def concatenate(cls, batches: list[ParamBatch] | tuple[ParamBatch, ...]) -> ParamBatch:
+        """One batch holding the environments of ``batches`` in order."""
+        return cls(**{name: np.concatenate([getattr(b, name) for b in batches]) for name in PARAM_FIELDS})
+
     def non_nominal(self) -> tuple[str, ...]:
         """Fields that differ from nominal in any environment."""
         return tuple(name for name in PARAM_FIELDS if np.any(getattr(self, name) != NEUTRAL[name]))

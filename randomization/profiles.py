@@ -25,13 +25,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields, replace
 
+import numpy as np
+
 from randomization.params import ParamBatch, ParamError
 
 
 def _check_finite(terms: object, key: str) -> None:
     for f in fields(terms):
         value = getattr(terms, f.name)
-        if isinstance(value, str):
+        if isinstance(value, str) or value is None:
             continue
         values = value if isinstance(value, tuple) else (value,)
         if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
@@ -106,8 +108,11 @@ class ProxyTerms:
     """An unmodelled point mass on the payload link, as a fraction of that link's mass."""
     payload_link: str = ""
     """Link carrying the payload ('' = the last massive link)."""
-    payload_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """Payload position in the payload link's frame, relative to the link's COM (m)."""
+    payload_offset_m: tuple[float, float, float] | None = None
+    """Payload position in the payload link's frame, relative to the link's COM (m). None (the
+    default): the COM's own offset from the link frame, so the payload sits at twice the COM's
+    distance from the joint. A payload at the COM would add no moment about it and barely change
+    the dynamics a policy feels (a reviewed cart-pole scored *higher* with it)."""
     stiction_ratio: float = 1.0
     """Static over sliding friction (>= 1): a joint at rest breaks away only above ratio x friction."""
     torque_speed_limit: float = 0.0
@@ -117,6 +122,11 @@ class ProxyTerms:
     """First-order lag between commanded and applied torque (0 = none)."""
     timestep_divisor: int = 1
     """The proxy integrates at the robot's timestep / divisor."""
+
+    def payload_position_m(self, com_m: np.ndarray) -> np.ndarray:
+        """Where the payload sits in the payload link's frame, given that link's COM there."""
+        com_m = np.asarray(com_m, dtype=np.float64)
+        return com_m + (com_m if self.payload_offset_m is None else np.asarray(self.payload_offset_m))
 
     def validate(self, key: str) -> None:
         _check_finite(self, key)
@@ -175,7 +185,8 @@ class RealityProfile:
         for group in _GROUPS:
             terms = getattr(self, group)
             data.update({f.name: getattr(terms, f.name) for f in fields(terms)})
-        data["payload_offset_m"] = list(self.proxy.payload_offset_m)
+        offset = self.proxy.payload_offset_m
+        data["payload_offset_m"] = None if offset is None else list(offset)
         return data
 
     @classmethod
@@ -191,7 +202,7 @@ class RealityProfile:
                 known = sorted(["name", *_GROUP_OF])
                 raise ParamError(f"{where}.{name}.{k}: unknown key (known: {', '.join(known)})")
             grouped[_GROUP_OF[k]][k] = value
-        if "payload_offset_m" in grouped["proxy"]:
+        if grouped["proxy"].get("payload_offset_m") is not None:
             offset = grouped["proxy"]["payload_offset_m"]
             if not (isinstance(offset, (list, tuple)) and len(offset) == 3):
                 raise ParamError(f"{where}.{name}.payload_offset_m: expected [x, y, z] in metres")

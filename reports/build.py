@@ -98,6 +98,8 @@ def _page(inputs: list[Path], loaded: list[ReportInput], traced: Evaluation | No
         gates=gates,
         figures={name: figure_json(fig) for name, fig in figs.items()},
         breaking_fraction=BREAKING_FRACTION,
+        robustness_omitted=tables.omitted_sweeps(evaluations),
+        parity_flag=tables.PARITY_FLAG,
         parity=parity,
         parity_path=parity_path,
         trajectory_episode=TRAJECTORY_EPISODE,

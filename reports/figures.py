@@ -13,7 +13,7 @@ import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
 from pipeline.artifacts import ACTION_PREFIX, JOINT_POSITION_PREFIX, TRAIN_LOG_EVAL_COLUMN
-from pipeline.metrics import robustness_summary
+from pipeline.metrics import BREAKING_FRACTION, crossed_interval, robustness_curve, robustness_summary
 from reports.inputs import Evaluation, ReportInput
 
 PALETTE = plotly.colors.qualitative.Plotly
@@ -62,7 +62,123 @@ def _groups(evaluations: list[Evaluation]) -> dict[str, list[Evaluation]]:
     return groups
 
 
+def _rgba(color: str, alpha: float) -> str:
+    r, g, b = (int(color[i : i + 2], 16) for i in (1, 3, 5))
+    return f"rgba({r}, {g}, {b}, {alpha})"
+
+
+def _point_scores(evaluation: Evaluation, parameter: str, severities: list[float]) -> list[np.ndarray]:
+    """Per severity of one robustness sweep: the episodes' normalised scores in episode order."""
+    table = evaluation.episodes
+    rows = table[table["domain"] == f"sweep-{parameter}"]
+    return [
+        rows[np.isclose(rows["severity"].to_numpy(float), s)].sort_values("episode")["normalised_score"].to_numpy(float)
+        for s in severities
+    ]
+
+
+def curve_with_intervals(members: list[Evaluation], parameter: str, seed: int = 0) -> dict | None:
+    """The curve drawn for a group of evaluations (one policy, or the seeds of a DR level): mean
+    scores with per-point 95 % CIs and the breaking point with its CI (``breaking_point_ci`` None
+    when not computed).
+
+    One policy: its summary's curve, intervals included (computed here from its episodes for outputs
+    written before the summary had them). Several seeds: each point's mean over seeds and episodes
+    with the crossed-design interval (:func:`pipeline.metrics.crossed_interval`: the same episodes
+    for every seed); the breaking point is that of the mean curve, without an interval, since a
+    bootstrap of a grid index over a few seeds would under-cover."""
+    curves = [e.summary.robustness[parameter] for e in members if parameter in e.summary.robustness]
+    if not curves:
+        return None
+    severities = list(curves[0].severities)
+    with_curve = [e for e in members if parameter in e.summary.robustness]
+    if len(with_curve) == 1:
+        curve = curves[0]
+        if curve.ci_low is not None and curve.ci_high is not None and curve.breaking_point_ci is not None:
+            return {**curve.to_dict(), "breaking_point_ci": curve.breaking_point_ci.to_dict()}
+        points = _point_scores(with_curve[0], parameter, severities)
+        if all(p.size for p in points):
+            return robustness_curve(severities, points, np.random.default_rng(seed))
+        return {**curve.to_dict(), "ci_low": None, "ci_high": None, "breaking_point_ci": None}
+    means = np.mean([c.mean_scores for c in curves], axis=0)
+    per_member = [_point_scores(e, parameter, severities) for e in with_curve]
+    low, high = [], []
+    for k in range(len(severities)):
+        count = min(points[k].size for points in per_member)
+        if count < 2:
+            low.append(math.nan)
+            high.append(math.nan)
+            continue
+        _, lo, hi = crossed_interval(np.stack([points[k][:count] for points in per_member]))
+        low.append(float(lo))
+        high.append(float(hi))
+    return {
+        "severities": severities,
+        "mean_scores": means.tolist(),
+        "ci_low": low,
+        "ci_high": high,
+        **robustness_summary(severities, means),
+        "breaking_point_ci": None,
+    }
+
+
+def _band(severities, low, high, color: str, group: str, row: int, col: int, fig: go.Figure) -> None:
+    finite = [i for i in range(len(severities)) if math.isfinite(low[i]) and math.isfinite(high[i])]
+    if not finite:
+        return
+    x = [severities[i] for i in finite]
+    fig.add_trace(
+        go.Scatter(
+            x=x + x[::-1],
+            y=[high[i] for i in finite] + [low[i] for i in finite][::-1],
+            fill="toself",
+            fillcolor=_rgba(color, 0.18),
+            line={"width": 0},
+            mode="lines",
+            name=f"{esc(group)} 95 % CI",
+            legendgroup=esc(group),
+            showlegend=False,
+            hoverinfo="skip",
+        ),
+        row=row,
+        col=col,
+    )
+
+
+def _breaking_interval(curve: dict, color: str, group: str, parameter: str, row: int, col: int, fig) -> None:
+    """The breaking point's CI as a segment at the breaking threshold (BREAKING_FRACTION x nominal);
+    an end beyond the grid is drawn to the last severity and said in the hover text."""
+    ci = curve["breaking_point_ci"]
+    if ci is None or ci["low"] is None:
+        return
+    severities = curve["severities"]
+    high = ci["high"] if ci["high"] is not None else severities[-1]
+    beyond = " (beyond the grid)" if ci["high"] is None else ""
+    y = BREAKING_FRACTION * curve["nominal_score"]
+    fig.add_trace(
+        go.Scatter(
+            x=[ci["low"], high],
+            y=[y, y],
+            mode="lines+markers",
+            marker={"symbol": "line-ns", "size": 10, "color": color, "line": {"width": 2, "color": color}},
+            line={"color": color, "width": 2, "dash": "dot"},
+            name=f"{esc(group)} breaking point 95 % CI",
+            legendgroup=esc(group),
+            showlegend=False,
+            hovertemplate=(
+                f"{esc(group)}: breaking point of {esc(parameter)}, 95 % CI {ci['low']:g} to "
+                f"{ci['high'] if ci['high'] is not None else severities[-1]:g}{beyond}; "
+                f"{ci['no_break_fraction']:.0%} of resamples never break<extra></extra>"
+            ),
+        ),
+        row=row,
+        col=col,
+    )
+
+
 def robustness(evaluations: list[Evaluation]) -> go.Figure | None:
+    """Per swept parameter, one mean-score curve per group with its per-point 95 % CI band, the
+    breaking point (×) and the breaking point's 95 % CI (a dotted segment at the breaking threshold)."""
     parameters = list(dict.fromkeys(p for e in evaluations for p in e.summary.robustness))
     if not parameters:
         return None
@@ -71,12 +187,13 @@ def robustness(evaluations: list[Evaluation]) -> go.Figure | None:
     fig = make_subplots(rows=nrows, cols=cols, subplot_titles=[esc(p) for p in parameters], vertical_spacing=0.12)
     for g, (group, members) in enumerate(_groups(evaluations).items()):
         for p, parameter in enumerate(parameters):
-            curves = [e.summary.robustness[parameter] for e in members if parameter in e.summary.robustness]
-            if not curves:
+            curve = curve_with_intervals(members, parameter)
+            if curve is None:
                 continue
-            severities = list(curves[0].severities)
-            scores = np.mean([c.mean_scores for c in curves], axis=0)
+            severities, scores = list(curve["severities"]), list(curve["mean_scores"])
             row, col = p // cols + 1, p % cols + 1
+            if curve["ci_low"] is not None:
+                _band(severities, curve["ci_low"], curve["ci_high"], _color(g), group, row, col, fig)
             fig.add_trace(
                 go.Scatter(
                     x=severities,
@@ -91,12 +208,13 @@ def robustness(evaluations: list[Evaluation]) -> go.Figure | None:
                 row=row,
                 col=col,
             )
-            breaking = robustness_summary(severities, scores)["breaking_point"]
+            breaking = curve["breaking_point"]
             if breaking is not None:
                 fig.add_trace(
                     go.Scatter(
                         x=[breaking],
-                        y=[float(np.interp(breaking, severities, scores))],
+                        # the breaking point is a grid severity (np.interp would need an increasing axis)
+                        y=[scores[int(np.argmin(np.abs(np.asarray(severities, float) - breaking)))]],
                         mode="markers",
                         marker={"symbol": "x", "size": 12, "color": _color(g), "line": {"width": 2}},
                         name=f"{esc(group)} breaking point",
@@ -107,6 +225,7 @@ def robustness(evaluations: list[Evaluation]) -> go.Figure | None:
                     row=row,
                     col=col,
                 )
+            _breaking_interval(curve, _color(g), group, parameter, row, col, fig)
     fig.update_yaxes(title_text="score", col=1)
     fig.update_layout(**LAYOUT, height=280 * nrows + 80)
     return fig
@@ -147,19 +266,34 @@ def training(evaluations: list[Evaluation]) -> go.Figure | None:
     return fig
 
 
+def _interval(estimate, digits: int, signed: bool) -> str:
+    """' [low, high]' of a bootstrap CI, or '' when there is none (older outputs, too few policies)."""
+    if estimate is None or not (np.isfinite(estimate.low) and np.isfinite(estimate.high)):
+        return ""
+    fmt = f"{{:{'+' if signed else ''}.{digits}f}}"
+    return f" [{fmt.format(estimate.low)}, {fmt.format(estimate.high)}]"
+
+
+def _correlation_title(target: str, c) -> str:
+    if not np.isfinite(c.spearman):
+        return f"{esc(target)}: SRCC n/a"
+    return (  # two lines: with their intervals, both do not fit a third of the page
+        f"{esc(target)}: SRCC {c.spearman:+.2f}{_interval(c.spearman_ci, 2, True)}<br>"
+        f"MMRV {c.mmrv:.3f}{_interval(c.mmrv_ci, 3, False)}"
+    )
+
+
 def correlation(report_input: ReportInput) -> go.Figure | None:
-    """Source against target score per policy of a sweep, per target, with SRCC and MMRV."""
+    """Source against target score per policy of a sweep, per target, with SRCC and MMRV (and their
+    95 % bootstrap CIs over policies, where the summary has them)."""
     correlations = report_input.summary.correlation
     if not correlations:
         return None
     targets = list(correlations)
     cols = min(3, len(targets))
     nrows = math.ceil(len(targets) / cols)
-    titles = [
-        f"{esc(t)}: SRCC {c.spearman:+.2f}, MMRV {c.mmrv:.3f}" if np.isfinite(c.spearman) else f"{esc(t)}: SRCC n/a"
-        for t, c in correlations.items()
-    ]
-    fig = make_subplots(rows=nrows, cols=cols, subplot_titles=titles, vertical_spacing=0.15)
+    titles = [_correlation_title(t, c) for t, c in correlations.items()]
+    fig = make_subplots(rows=nrows, cols=cols, subplot_titles=titles, vertical_spacing=0.2)
     levels = {e.label: e.level for e in report_input.evaluations}
     level_color = {level: _color(i) for i, level in enumerate(dict.fromkeys(levels.values()))}
     for k, c in enumerate(correlations.values()):
@@ -195,7 +329,7 @@ def correlation(report_input: ReportInput) -> go.Figure | None:
         )
     fig.update_xaxes(title_text="source score")
     fig.update_yaxes(title_text="target score", col=1)
-    fig.update_layout(**LAYOUT, height=330 * nrows + 60)
+    fig.update_layout(**{**LAYOUT, "margin": {**LAYOUT["margin"], "t": 70}}, height=350 * nrows + 80)
     return fig
 
 

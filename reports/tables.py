@@ -20,6 +20,9 @@ VERDICT_RULE = (
     f"fails to transfer: the gap is at least {FAILS_FROM}; degrades: anything between "
     "(gaps in normalised score: 0 = the zero-action policy, 1 = the per-step maximum)"
 )
+PARITY_FLAG = "parity failed: numbers not trustworthy"
+"""The flag on every headline row of an evaluation whose gaps were reported over a failed backend
+parity check (``evaluate --allow-parity-failure``)."""
 EPISODE_COLUMNS = (  # the report's episode table (the columns of episodes.parquet: pipeline.artifacts)
     "policy",
     "level",
@@ -37,12 +40,16 @@ EPISODE_COLUMNS = (  # the report's episode table (the columns of episodes.parqu
 
 
 def verdict(gap: dict) -> str:
+    """The headline's verdict on a gap; 'unknown' when there is no interval to judge it by (a DR
+    level with one seed) unless the gap alone already fails."""
     if not math.isfinite(gap["value"]):
+        return "unknown"
+    if gap["value"] >= FAILS_FROM:
+        return "fails to transfer"
+    if not (math.isfinite(gap["ci_low"]) and math.isfinite(gap["ci_high"])):
         return "unknown"
     if gap["ci_high"] < TRANSFERS_BELOW:
         return "transfers"
-    if gap["value"] >= FAILS_FROM:
-        return "fails to transfer"
     return "degrades"
 
 
@@ -57,10 +64,18 @@ class HeadlineRow:
     baseline: str
     """'pass', 'fail' or '' when there is no baseline for this target."""
     baseline_note: str = ""
+    flag: str = ""
+    """A warning that the row's numbers cannot be trusted (:data:`PARITY_FLAG`), or ''."""
+
+
+def _flag(evaluations: list[Evaluation]) -> str:
+    """The flag of a headline row computed from these evaluations ('' when they can be trusted)."""
+    return PARITY_FLAG if any(e.summary.parity_overridden for e in evaluations) else ""
 
 
 def _evaluation_rows(report_input: ReportInput, gate: GateResult | None) -> list[HeadlineRow]:
     gate_rows = {row.target: row for row in gate.rows} if gate else {}
+    flag = _flag(report_input.evaluations)
     rows = []
     for target, t in report_input.summary.targets.items():
         g = gate_rows.get(target)
@@ -74,6 +89,7 @@ def _evaluation_rows(report_input: ReportInput, gate: GateResult | None) -> list
                 verdict(gap),
                 "" if g is None else ("fail" if g.regressed else "pass"),
                 "" if g is None else (g.reason or f"increase {g.increase:+.3f}, lower bound {g.lower_bound:+.3f}"),
+                flag,
             )
         )
     return rows
@@ -81,19 +97,34 @@ def _evaluation_rows(report_input: ReportInput, gate: GateResult | None) -> list
 
 def headline(inputs: list[ReportInput], gates: dict[str, GateResult]) -> list[HeadlineRow]:
     """Per target, per evaluated policy (or per DR level of a sweep): the gap with its CI, a verdict,
-    and the check against the committed baseline where ``gates`` has one for that experiment."""
+    the check against the committed baseline where ``gates`` has one for that experiment, and a flag
+    on every row of an evaluation reported over a failed parity check (for a DR level: when any of
+    its cells was)."""
     rows = []
     for report_input in inputs:
         if report_input.kind == "evaluate":
             rows += _evaluation_rows(report_input, gates.get(report_input.name))
         else:
             for level, targets in report_input.summary.levels.items():
+                flag = _flag([e for e in report_input.evaluations if e.level == level])
                 for target, t in targets.items():
                     gap = t.gap.as_dict()
                     rows.append(
-                        HeadlineRow(f"DR level {level}", target, gap, t.target_success.as_dict(), verdict(gap), "")
+                        HeadlineRow(
+                            f"DR level {level}", target, gap, t.target_success.as_dict(), verdict(gap), "", flag=flag
+                        )
                     )
     return rows
+
+
+def omitted_sweeps(evaluations: list[Evaluation]) -> dict[str, str]:
+    """Robustness sweeps the evaluate stage left out because they cannot act on the robot or task:
+    parameter -> why, over every evaluation (the first reason given for a parameter)."""
+    out: dict[str, str] = {}
+    for evaluation in evaluations:
+        for parameter, reason in evaluation.summary.omitted_sweeps.items():
+            out.setdefault(parameter, reason)
+    return out
 
 
 def gap_matrix(inputs: list[ReportInput]) -> tuple[list[str], list[str], np.ndarray]:

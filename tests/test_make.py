@@ -27,13 +27,36 @@ def test_pipeline_runs_train_sweep_evaluate_report_over_files(tmp_path):
     stages = [m.group(1) for c in commands if (m := re.search(r"-m pipeline (\w+)", c))]
     order = [s for s in stages if s != "parity"]
     assert order == ["train", "evaluate", "sweep", "report"], stages
-    assert stages.count("parity") == 3
+    assert stages.count("parity") == len(ROBOT_NAMES)  # parity for every robot, gated or not
     assert any(f"--out {tmp_path}/cartpole/report" in c for c in commands)
 
 
-def test_regress_trains_and_evaluates_every_robot_then_gates(tmp_path):
+def _gated() -> list[str]:
+    return re.search(r"^REGRESS_ROBOTS := (.*)$", (ROOT / "Makefile").read_text(), re.M).group(1).split()
+
+
+def test_regress_trains_and_evaluates_every_gated_robot_then_gates(tmp_path):
+    """`make regress` gates REGRESS_ROBOTS; a registered robot left out (acrobot: its training does
+    not reach its success threshold, so its baseline could never fail) is said why in the Makefile.
+    On HEAD every robot was gated, acrobot with a floor of 0."""
+    gated = _gated()
+    assert gated and set(gated) < set(ROBOT_NAMES)
     commands = make("--no-print-directory", "-n", "-B", "regress", f"RUNS={tmp_path}").splitlines()
+    makefile = (ROOT / "Makefile").read_text()
     for robot in ROBOT_NAMES:
-        assert any(f"configs/regress/{robot}.toml" in c and " train " in c for c in commands)
-        assert any(f"--out {tmp_path}/regress/{robot}/eval" in c for c in commands)
+        trained = any(f"configs/regress/{robot}.toml" in c and " train " in c for c in commands)
+        evaluated = any(f"--out {tmp_path}/regress/{robot}/eval" in c for c in commands)
+        if robot in gated:
+            assert trained and evaluated, robot
+        else:
+            assert not trained and not evaluated, robot
+            assert re.search(rf"^# {robot} is not gated", makefile, re.M), (
+                f"the Makefile must say why {robot} is not gated"
+            )
     assert "-m pipeline regress" in commands[-1] and f"{tmp_path}/regress/summary.md" in commands[-1]
+
+
+def test_baseline_rewrites_the_gated_robots_only(tmp_path):
+    commands = make("--no-print-directory", "-n", "-B", "baseline", f"RUNS={tmp_path}").splitlines()
+    assert "-m pipeline baseline" in commands[-1]
+    assert sorted(re.findall(rf"{tmp_path}/regress/(\w+)/eval", commands[-1])) == sorted(_gated())

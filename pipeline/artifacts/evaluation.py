@@ -128,6 +128,20 @@ class TargetSummary(Record):
 
 
 @record
+class BreakingPointCI(Record):
+    """The bootstrap interval of a robustness curve's breaking point (:func:`pipeline.metrics.robustness_curve`)."""
+
+    low: float | None = key(Nullable(NUMBER))
+    """The 2.5th percentile of the breaking severity over episode resamples, the break closest to
+    nominal (null: beyond the grid, more than 97.5 % of the resamples never break)."""
+    high: float | None = key(Nullable(NUMBER))
+    """The 97.5th percentile, the break furthest from nominal (null: beyond the grid, at least
+    2.5 % of the resamples never break within it)."""
+    no_break_fraction: float = key(NUMBER)
+    """Share of the resamples whose curve never breaks within the grid."""
+
+
+@record
 class RobustnessCurve(Record):
     """Mean score in the reality proxy as one parameter grows from nominal."""
 
@@ -135,10 +149,18 @@ class RobustnessCurve(Record):
     """The parameter's values, nominal first (in the parameter's own unit)."""
     mean_scores: tuple[float, ...] = key(ListOf(NUMBER))
     """Mean normalised score at each severity."""
+    ci_low: tuple[float, ...] | None = key(ListOf(NUMBER), optional=True)
+    """Lower bound of each point's 95 % bootstrap CI over episodes (absent in older outputs)."""
+    ci_high: tuple[float, ...] | None = key(ListOf(NUMBER), optional=True)
+    """Upper bound of each point's 95 % bootstrap CI over episodes (absent in older outputs)."""
     auc: float = key(NUMBER)
-    """Area under the curve over severities rescaled to [0, 1] (the mean score over the grid)."""
+    """Area under the mean-score curve by the trapezoid rule, severities rescaled to [0, 1] by their
+    distance from nominal: a flat curve at score s has AUC s; on an uneven grid a point weighs by the
+    width of its trapezoids (not the plain mean score over the grid)."""
     breaking_point: float | None = key(Nullable(NUMBER))
     """The first severity whose score falls below BREAKING_FRACTION x nominal (null: none)."""
+    breaking_point_ci: BreakingPointCI | None = key(Nested(BreakingPointCI), optional=True)
+    """The breaking point's bootstrap interval over episodes (absent in older outputs)."""
     nominal_score: float = key(NUMBER)
     """The score at the first (nominal) severity."""
 
@@ -169,6 +191,23 @@ class EvaluationSummary(Record):
     sequence is replayed open loop."""
     parity_passed: bool | None = key(BOOL, optional=True)
     """Whether the backend parity table (parity.json) passed (absent in older outputs)."""
+    parity_override: bool | None = key(BOOL, optional=True)
+    """True when parity failed and the gaps were reported anyway (``evaluate --allow-parity-failure``):
+    the report flags every row and the gate fails the evaluation. Absent means false: see
+    :attr:`parity_overridden`."""
+    robustness_omitted: dict[str, str] | None = key(MappingOf(STR), optional=True)
+    """Robustness sweeps left out because they cannot act on this robot or task: parameter -> why
+    (absent means none: see :attr:`omitted_sweeps`)."""
+
+    @property
+    def parity_overridden(self) -> bool:
+        """Whether these numbers were reported over a failed parity check."""
+        return bool(self.parity_override)
+
+    @property
+    def omitted_sweeps(self) -> dict[str, str]:
+        """Robustness sweeps left out, parameter -> why ({} when none were)."""
+        return dict(self.robustness_omitted or {})
 
     @property
     def name(self) -> str:

@@ -72,11 +72,18 @@ class LevelGap(Record):
     """One target at one DR level, over the level's seeds."""
 
     gap: Estimate = key(ESTIMATE)
-    """Mean source minus target score; the CI resamples seeds, then episode pairs within each."""
+    """Mean source minus target score over the level's seeds and episodes. Every cell is evaluated
+    on the same episodes, so seeds and episodes are crossed random factors: the CI is the two-way
+    random-effects interval with t quantiles for the few seeds (:func:`pipeline.metrics.crossed_gap`;
+    NaN bounds with one seed). Outputs written before it resampled seeds, then episodes within each seed, which
+    made intervals too narrow."""
     seeds: int = key(INT)
     """Seeds (policies) with paired episodes in this target."""
     target_success: Estimate = key(ESTIMATE)
     """Success rate in the target over every episode of the level, Wilson interval."""
+    episodes: int | None = key(INT, optional=True)
+    """Episodes every seed has in the source and this target, which the gap is taken over (absent in
+    older outputs)."""
 
 
 @record
@@ -84,16 +91,25 @@ class Correlation(Record):
     """How well source scores rank the sweep's policies as one target does."""
 
     policies: int = key(INT)
+    """Policies (cells) with scores in both the source and this target."""
     pearson: float = key(NUMBER)
     """Pearson correlation of mean source and target scores (NaN with fewer than 2 policies or no spread)."""
     spearman: float = key(NUMBER)
     """Spearman rank correlation (SRCC)."""
     mmrv: float = key(NUMBER)
-    """Mean maximum rank violation, in normalised score (0: the source ranks as the target does)."""
+    """Mean maximum rank violation, in normalised score (0: the source ranks as the target does);
+    ties as in SIMPLER's reference code (:func:`pipeline.metrics.mmrv`)."""
     source_scores: dict[str, float] = key(MappingOf(NUMBER))
     """Mean source score per cell."""
     target_scores: dict[str, float] = key(MappingOf(NUMBER))
     """Mean target score per cell."""
+    pearson_ci: Estimate | None = key(ESTIMATE, optional=True)
+    """Pearson with a percentile-bootstrap CI over policies (:func:`pipeline.metrics.policy_bootstrap`;
+    NaN bounds with fewer than 3 policies). The CIs are absent in older outputs."""
+    spearman_ci: Estimate | None = key(ESTIMATE, optional=True)
+    """SRCC with its bootstrap CI over policies."""
+    mmrv_ci: Estimate | None = key(ESTIMATE, optional=True)
+    """MMRV with its bootstrap CI over policies."""
 
 
 @record

@@ -17,6 +17,11 @@ friction can stop it within the step), actuator forces explicit at every physics
 integrates damping explicitly (its own scheme; no implicit option): a genuine simulator
 difference, covered by looser PyBullet tolerances in parity. ``forward_dynamics`` returns the
 continuous-time acceleration M^-1 (tau - bias - D v + friction) in every backend.
+
+Joint position limits (the URDF's) hold in every backend's ``step``, each engine's own way: MuJoCo
+a soft constraint (``mjcf.py`` states its softness), PyBullet a joint-limit constraint corrected
+by ERP, Pinocchio (and the proxy) a rigid, inelastic stop resolved within the step. Parity's limit
+rollout compares them; ``forward_dynamics`` is meant for states inside the limits.
 """
 
 from __future__ import annotations
@@ -76,8 +81,9 @@ class Simulator(ABC):
         """Set the joint state of the chosen environments (all by default)."""
 
     @abstractmethod
-    def step(self, command: np.ndarray, n_substeps: int | None = None) -> None:
-        """Hold ``command`` (N, A) for n_substeps physics steps (default: robot.decimation)."""
+    def step(self, command: np.ndarray, n_substeps: int | np.ndarray | None = None) -> None:
+        """Hold ``command`` (N, A) for n_substeps physics steps (default: robot.decimation): one
+        count for every environment, or (N,) counts, one per environment (control-period jitter)."""
 
     @abstractmethod
     def state(self) -> JointState:
@@ -129,6 +135,26 @@ class Simulator(ABC):
         if command.shape != expected:
             raise ValueError(f"command has shape {command.shape}, expected {expected}")
         return command
+
+    def _check_substeps(self, n_substeps: int | np.ndarray | None) -> np.ndarray:
+        """(N,) physics steps per environment for ``step``'s n_substeps."""
+        if n_substeps is None:
+            return np.full(self.num_envs, self.robot.decimation, dtype=np.int64)
+        steps = np.broadcast_to(np.asarray(n_substeps), (self.num_envs,))
+        if not np.all(steps == np.round(steps)) or steps.min() < 1:
+            raise ValueError(f"n_substeps must be whole numbers >= 1, got {n_substeps}")
+        return steps.astype(np.int64)
+
+    def _common_substeps(self, n_substeps: int | np.ndarray | None) -> int:
+        """The one substep count of a backend that steps every environment together (MuJoCo's
+        batch, PyBullet's world); different counts per environment are refused by name."""
+        steps = self._check_substeps(n_substeps)
+        if np.any(steps != steps[0]):
+            raise UnsupportedParamError(
+                f"the {self.name} backend steps all environments together: it cannot apply per-environment "
+                "control-period jitter (different n_substeps per environment)"
+            )
+        return int(steps[0])
 
     def _check_state(self, state: JointState, n: int) -> None:
         expected = (n, self.robot.n_joints)

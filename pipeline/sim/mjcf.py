@@ -3,6 +3,16 @@
 MuJoCo's URDF import brings kinematics, inertia, joint limits, damping (dof_damping) and friction
 (dof_frictionloss) but no actuators; we add them, with sensors and options, so that the model
 follows the command semantics of ``pipeline.sim.base``.
+
+Joint limits: a URDF revolute or prismatic joint imports as limited (jnt_range from <limit>), and
+MuJoCo resolves it as a *soft* constraint with its defaults, left as they are (it is the training
+simulator's world): solref (0.02 s, damping ratio 1) and solimp (0.9, 0.95, 0.001 m, 0.5, 2),
+margin 0. A joint pressed into its limit settles about (1 - d) / d * a / k past it, d = 0.9-0.95
+the impedance and k = 1 / (0.95 * 0.02 s)^2 ~ 2.8e3 s^-2 the stiffness per unit acceleration a it
+is pushed with, and an impact at speed v overshoots by roughly v * 0.02 s / e. Measured: 0.057 rad
+on the Panda's joint 4 under a saturated 87 N·m PD push, 0.067 m on the cart-pole's slider at 20 N.
+PyBullet (ERP-corrected) and the Pinocchio proxy (rigid, inelastic) penetrate less or not at all;
+``parity.py``'s limit rollout states the tolerance this needs.
 """
 
 from __future__ import annotations

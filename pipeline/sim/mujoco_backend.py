@@ -53,9 +53,9 @@ class MujocoSimulator(Simulator):
         self._xfrc[ids] = 0.0
         self.batch.forward(ids)
 
-    def step(self, command: np.ndarray, n_substeps: int | None = None) -> None:
+    def step(self, command: np.ndarray, n_substeps: int | np.ndarray | None = None) -> None:
         self._ctrl[:, self._act_ids] = self._check_command(command)
-        self.batch.step(nstep=n_substeps or self.robot.decimation)
+        self.batch.step(nstep=self._common_substeps(n_substeps))  # the batch steps every simulation together
 
     def apply_link_forces(self, forces_n: np.ndarray) -> None:
         # xfrc_applied acts at the body's centre of mass, in the world frame: what a push is.

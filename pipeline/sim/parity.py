@@ -1,12 +1,15 @@
 """Backend parity: prove the interface before any transfer gap is reported.
 
-Two checks per backend pair, at nominal parameters and at a perturbed set:
+Three checks per backend pair, at nominal parameters and at a perturbed set:
 
 (a) forward dynamics: joint accelerations at random states (within joint limits) and random joint
     torques. Error = max over samples of ||a_x - a_y||_inf / max(||a_y||_inf, 1 rad/s²), so it is
     relative for large accelerations and absolute (rad/s²) near zero.
 (b) open-loop rollouts: the same command sequence for 1 s of simulated time from the same state.
     Error = max over the trajectory of |q_x - q_y| (rad or m).
+(c) a joint-limit rollout (robots with a limited actuated joint): one joint starts near its limit
+    and a constant command presses it in for the rest of 0.5 s (``make_limit_rollout``).
+    Error = max over the trajectory of |q_x - q_y| of that joint.
 
 Tolerances (why these numbers; measured values are in the README):
 - MuJoCo vs Pinocchio accelerations <= 1e-6 relative: both are exact rigid-body algorithms on the
@@ -22,6 +25,16 @@ Tolerances (why these numbers; measured values are in the README):
   scheme by O(h D / M) per step: measured 3e-5 to 3e-4 rad over 1 s on the shipped robots, 1.5e-3
   on a light third-party double pendulum (h D / M = 0.1): 1e-2. Interface bugs (joint order,
   inertia import, default motors) show as 1e-1 to 1 rad.
+- limit rollouts: every engine enforces the limit, but not alike. MuJoCo's is a soft constraint
+  (solref 0.02 s, see ``mjcf.py``) that yields on impact and under the press; PyBullet's is
+  corrected towards the limit by ERP over a few steps; the Pinocchio backend's is rigid and
+  inelastic (``pinocchio_backend.py``). The pushed joint differs by how far each lets it past the
+  limit. Measured (``python -m pipeline parity``, impact at about 1 rad/s or m/s): MuJoCo 1.2e-2
+  rad past the Panda's joint 4 on impact (4e-3 once pressed in), 6e-3 m on the cart-pole;
+  PyBullet <= 4e-4; Pinocchio 0. So pairs with MuJoCo <= 1.2e-2, PyBullet vs Pinocchio <= 2.4e-3.
+  Tolerances: 3e-2 with MuJoCo, 1e-2 otherwise (PyBullet yields up to 5e-3 under a saturated
+  push). A backend without the limit shows as the joint's travel past it within 0.5 s: 0.13 rad
+  on the Panda (its PD target is only 0.05 rad past), 0.31 m on the cart-pole.
 """
 
 from __future__ import annotations
@@ -47,6 +60,17 @@ ROLLOUT_TOLERANCE = {
     (False, "perturbed"): 1e-2,
 }
 """By ('is the exact pair', condition)."""
+LIMIT_TOLERANCE = {True: 3e-2, False: 1e-2}
+"""Limit rollouts, by 'MuJoCo is in the pair' (its soft limit yields; see the module docstring)."""
+LIMIT_DURATION_S = 0.5
+"""Length of the limit rollout: the pushed joint arrives within its first half and is pressed in
+for the rest, long enough for MuJoCo's soft limit (time constant 0.02 s) to settle."""
+LIMIT_GAP = 0.1
+"""The pushed joint starts this far inside its limit (rad or m; a quarter of the range if smaller)."""
+LIMIT_REACHED = 1e-4
+"""A pushed joint that stays further than this inside its limit (rad or m) never reached it."""
+LIMIT_PRESS = 0.05
+"""PD robots: the pushed joint's target lies this far past its limit (rad or m)."""
 MIN_SLIDING_SPEED = 0.2
 """Sampled joint speeds are at least this (rad/s or m/s) so Coulomb friction slides, where its
 force is unambiguous (-F sign v) in every engine; at rest it is set-valued."""
@@ -89,7 +113,8 @@ def sample_states(robot: Robot, n: int, rng: np.random.Generator) -> tuple[Joint
     lower, upper = robot.position_limits()
     lower = np.where(np.isfinite(lower), lower, -np.pi)
     upper = np.where(np.isfinite(upper), upper, np.pi)
-    # Stay clear of the limits: MuJoCo and PyBullet activate limit constraints there, Pinocchio has none.
+    # Stay clear of the limits: every backend resolves them there, each its own way (the limit
+    # rollout compares that).
     margin = 0.05 * (upper - lower)
     pos = rng.uniform(lower + margin, upper - margin, size=(n, robot.n_joints))
     speed = rng.uniform(MIN_SLIDING_SPEED, 2.0, size=(n, robot.n_joints))
@@ -138,8 +163,8 @@ def make_rollout(robot: Robot, params: PhysicsParams, duration_s: float, rng: np
     Torque robots: the torques that track a smooth reference motion, from Pinocchio's inverse
     dynamics at the given parameters. Each joint moves monotonically, q(t) = q0 + A sin(pi t / 3T),
     by at most 0.5 rad (or m) and half the way to its limit, so velocities never cross zero
-    (no stick-slip) and no limit is touched (MuJoCo and PyBullet resolve limits differently;
-    Pinocchio has none). Random torques at a URDF's effort limit would fling light links into their
+    (no stick-slip) and no limit is touched (each engine resolves limits its own way: the limit
+    rollout compares that). Random torques at a URDF's effort limit would fling light links into their
     limits. Unactuated joints get no torque and move passively.
     PD robots: position targets within 0.3 rad of the default pose, held per control step.
     """
@@ -172,11 +197,69 @@ def make_rollout(robot: Robot, params: PhysicsParams, duration_s: float, rng: np
 
 
 @dataclass(frozen=True)
+class LimitRollout:
+    """A rollout that presses one joint into one of its position limits."""
+
+    rollout: Rollout
+    joint: int
+    """Canonical index of the pushed joint."""
+    limit: float
+    """The limit it is pressed into (rad or m)."""
+    side: float
+    """-1 for its lower limit, +1 for its upper."""
+
+
+def make_limit_rollout(robot: Robot, params: PhysicsParams) -> LimitRollout | None:
+    """One actuated joint pressed into a position limit by a constant command for LIMIT_DURATION_S
+    (None if the robot has no limited actuated joint).
+
+    The joint is the actuated one whose default pose is nearest a finite limit (the Panda's joint 4,
+    the one reach policies drove past its limit; the cart-pole's slider), pushed toward that
+    limit; the others start at the default pose. It starts at rest LIMIT_GAP inside the limit.
+    Torque robots: constant joint torques g(q0) (holding the start pose against gravity), plus on
+    the pushed joint M_jj * alpha toward the limit, alpha = 8 gap / T^2: alone it would arrive
+    halfway through the run at 4 gap / T (0.8 rad/s or m/s), then stay pressed in; clipped to the
+    torque limit.
+    PD robots: targets at the start pose, the pushed joint's LIMIT_PRESS past its limit (a press
+    of kp * LIMIT_PRESS, the gentle end of what a target past a limit does; the Panda's joint 4
+    arrives after 0.08 s at about 1 rad/s).
+    """
+    lower, upper = robot.position_limits()
+    q0 = np.array(robot.default_pose)
+    idx = robot.actuated_index
+    candidates = []
+    for k in idx:
+        for side, limit in ((-1.0, lower[k]), (1.0, upper[k])):
+            if np.isfinite(limit):
+                candidates.append((abs(q0[k] - limit), int(k), side, float(limit)))
+    if not candidates:
+        return None
+    _, joint, side, limit = min(candidates)
+    gap = min(LIMIT_GAP, 0.25 * (upper[joint] - lower[joint]))
+    start = q0.copy()
+    start[joint] = limit - side * gap
+    state = JointState(start[None], np.zeros((1, robot.n_joints)))
+    steps = max(1, round(LIMIT_DURATION_S / robot.control_dt_s))
+    if robot.actuator_kind == "pd":
+        target = start[idx].copy()
+        target[list(idx).index(joint)] = limit + side * LIMIT_PRESS
+        return LimitRollout(Rollout(state, np.tile(target, (steps, 1)), robot.decimation), joint, limit, side)
+    ref = RigidBodyReference(robot, params)
+    alpha = 8.0 * gap / (steps * robot.control_dt_s) ** 2
+    torque = ref.gravity_torque(start)
+    torque[joint] += side * ref.joint_inertia(start)[joint, joint] * alpha
+    limit_nm = np.array(robot.torque_limit)
+    command = np.clip(torque[idx], -limit_nm, limit_nm)
+    return LimitRollout(Rollout(state, np.tile(command, (steps, 1)), robot.decimation), joint, limit, side)
+
+
+@dataclass(frozen=True)
 class ParityRow:
     condition: str
     """'nominal' or 'perturbed'."""
     check: str
-    """'accel' (forward dynamics, relative) or 'rollout' (max |q| difference over 1 s)."""
+    """'accel' (forward dynamics, relative), 'rollout' (max |q| difference over 1 s) or 'limit'
+    (the same, one joint pressed into its limit)."""
     pair: tuple[str, str]
     error: float
     tolerance: float
@@ -216,7 +299,8 @@ def _accel_row(robot, condition, pair, params, dropped, state, torque) -> Parity
     return ParityRow(condition, "accel", pair, float(np.max(errors[sliding])), tol, dropped, note)
 
 
-def _rollout_row(robot, condition, pair, params, dropped, rollout: Rollout) -> ParityRow:
+def _trajectories(robot, pair, params, rollout: Rollout) -> dict[str, np.ndarray]:
+    """Per backend of the pair: joint positions (steps, J) after each command of the rollout."""
     trajectories = {}
     for name in pair:
         sim = make_simulator(name, robot, 1)
@@ -228,6 +312,11 @@ def _rollout_row(robot, condition, pair, params, dropped, rollout: Rollout) -> P
             traj.append(sim.state().joint_pos[0])
         trajectories[name] = np.array(traj)
         sim.close()
+    return trajectories
+
+
+def _rollout_row(robot, condition, pair, params, dropped, rollout: Rollout) -> ParityRow:
+    trajectories = _trajectories(robot, pair, params, rollout)
     a, b = pair
     error = float(np.max(np.abs(trajectories[a] - trajectories[b])))
     at_limit = [name for name, traj in trajectories.items() if _touches_limit(robot, traj)]
@@ -237,6 +326,28 @@ def _rollout_row(robot, condition, pair, params, dropped, rollout: Rollout) -> P
     note = "; ".join(notes)
     tol = ROLLOUT_TOLERANCE[(frozenset(pair) == EXACT_PAIR, condition)]
     return ParityRow(condition, "rollout", pair, error, tol, dropped, note)
+
+
+def _limit_row(robot, condition, pair, params, dropped, press: LimitRollout) -> ParityRow:
+    trajectories = _trajectories(robot, pair, params, press.rollout)
+    a, b = pair
+    # The pushed joint only: the jolt of a stop reaches the other joints too, but an arm held by
+    # constant torques is gravity-unstable, and a 1e-3 difference in that jolt grows without bound
+    # (a third-party SO-101's wrist: 0.37 rad within 1 s). The ordinary rollouts cover the rest.
+    error = float(np.max(np.abs(trajectories[a][:, press.joint] - trajectories[b][:, press.joint])))
+    side = "lower" if press.side < 0 else "upper"
+    depth = {
+        name: float(np.max(press.side * (traj[:, press.joint] - press.limit))) for name, traj in trajectories.items()
+    }
+    note = f"{robot.joint_names[press.joint]} pressed into its {side} limit; deepest past it: " + ", ".join(
+        f"{name} {d if d > 0 else 0.0:.1e}" for name, d in depth.items()
+    )
+    short = [name for name, d in depth.items() if d < -LIMIT_REACHED]
+    if short:
+        # Coupling can hold a weak joint off its limit (a light gripper on a falling arm).
+        note += f"; it never reached the limit in {', '.join(short)}: that much of this row compares no limit"
+    tol = LIMIT_TOLERANCE["mujoco" in pair]
+    return ParityRow(condition, "limit", pair, error, tol, dropped, note)
 
 
 def run_parity(
@@ -258,6 +369,9 @@ def run_parity(
             # The same draw for every pair; the reference torques use the pair's own parameters.
             rollout = make_rollout(robot, pair_params, duration_s, np.random.default_rng([seed, c, 2]))
             rows.append(_rollout_row(robot, condition, pair, pair_params, dropped, rollout))
+            press = make_limit_rollout(robot, pair_params)
+            if press is not None:
+                rows.append(_limit_row(robot, condition, pair, pair_params, dropped, press))
     return rows
 
 

@@ -6,7 +6,9 @@ Pinocchio conversions (continuous joints are (cos, sin) pairs in q) come from
 handled here:
 - ``aba`` uses ``model.armature`` but not ``model.damping`` or ``model.friction``: viscous damping and
   Coulomb friction are applied here as joint torques;
-- inertias are perturbed on per-environment model copies (``PinocchioModel.compose``), never in place.
+- inertias are perturbed on per-environment model copies (``PinocchioModel.compose``), never in place;
+- ``aba`` knows no joint limits: the URDF position limits are hard, inelastic limits resolved here,
+  in the same semi-implicit step (``_limit_velocity``).
 """
 
 from __future__ import annotations
@@ -52,6 +54,14 @@ class PinocchioSimulator(Simulator):
             np.zeros((num_envs, nv)),
             np.zeros((num_envs, nv)),
         )
+        lower, upper = robot.position_limits()
+        self._lower_v, self._upper_v = np.full(nv, -np.inf), np.full(nv, np.inf)
+        """Joint position limits (v-order, rad or m; infinite where unlimited)."""
+        self._lower_v[self._v_idx], self._upper_v[self._v_idx] = lower, upper
+        self._limited_v = np.isfinite(self._lower_v) | np.isfinite(self._upper_v)
+        self._limit_q_idx = np.zeros(nv, dtype=np.int64)
+        """Per dof: its index in q (a limited joint is never continuous: one q entry per dof)."""
+        self._limit_q_idx[self._v_idx] = self._layout.q_idx
         self._angle = np.tile(np.array(robot.default_pose), (num_envs, 1))
         self._q = np.stack([self._layout.to_pin_q(self._angle[i]) for i in range(num_envs)])
         self._v = np.zeros((num_envs, m.nv))
@@ -141,10 +151,11 @@ class PinocchioSimulator(Simulator):
         model = self._implicit[i] if use_implicit else self._models[i]
         return pin.aba(model, self._datas[i], q, v, total).copy()
 
-    def step(self, command: np.ndarray, n_substeps: int | None = None) -> None:
+    def step(self, command: np.ndarray, n_substeps: int | np.ndarray | None = None) -> None:
         command = self._check_command(command)
         h = self.dt
-        steps = (n_substeps or self.robot.decimation) * self.refine
+        substeps = self._check_substeps(n_substeps) * self.refine
+        limited = bool(self._limited_v.any())
         vi = self._v_idx
         act_v = vi[self.robot.actuated_index]
         command_v = np.zeros(self.model.nv)
@@ -154,13 +165,104 @@ class PinocchioSimulator(Simulator):
             model = self._models[i]
             command_v[act_v] = command[i]
             pos_v[vi] = self._angle[i]
-            for _ in range(steps):
+            for _ in range(substeps[i]):
                 a = self._acceleration(i, q, v, self._actuator(i, command_v, pos_v, v, h), h, implicit=True)
                 v = v + h * a
+                landed = None
+                if limited:
+                    v, landed = self._limit_velocity(i, q, pos_v, v, h)
                 q = pin.integrate(model, q, v * h)
                 # The canonical (unwrapped) angle advances exactly as pin.integrate turns (cos, sin).
                 pos_v = pos_v + h * v
+                if landed is not None:
+                    q, pos_v, v = self._land(i, q, pos_v, v, landed)
             self._q[i], self._v[i], self._angle[i] = q, v, pos_v[vi]
+
+    # --- joint limits
+    #
+    # A hard, inelastic limit, resolved in the semi-implicit step itself: after v' = v + h a, the
+    # dofs that would pass a limit in q + h v' get the joint impulse that makes them land exactly on
+    # it, and once there the impulse that leaves them no velocity into it. Both are the same small
+    # problem: the velocity closest to the unconstrained one in the metric of the step's inertia
+    # (M + armature + h D, the operator the step itself inverts), within per-dof bounds (Gauss's
+    # principle of least constraint, as a box QP in the impulses). The impulse of one joint's limit
+    # reaches the others through that inertia, as a real end stop's would.
+    # Why not Pinocchio 4.1's JointLimitConstraintModel: its constraint solvers (ADMM, PGS on a
+    # Delassus operator) are built for contact with compliance and warm starts; a fixed-base robot
+    # here has at most 7 dofs and touches a limit on few steps, where this direct scheme is exact
+    # (it lands on the limit to round-off), costs nothing on steps away from limits (one vector
+    # comparison), and shares the projected Gauss-Seidel idiom of the friction solve above.
+
+    def _limit_velocity(
+        self, i: int, q: np.ndarray, pos_v: np.ndarray, v: np.ndarray, h: float
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The next velocity (v-order) with no limited dof past its limit after q + h v, and which
+        dofs the limit stopped (None when no limit is reached this step)."""
+        ahead = pos_v + h * v
+        # Unlimited dofs have infinite bounds: no mask needed on this path, taken at every step.
+        if not ((ahead < self._lower_v) | (ahead > self._upper_v)).any():
+            return v, None
+        # Velocity bounds that put each limited dof at most exactly on its limit after this step.
+        v_lower = np.where(self._limited_v, (self._lower_v - pos_v) / h, -np.inf)
+        v_upper = np.where(self._limited_v, (self._upper_v - pos_v) / h, np.inf)
+        v_next, impulse = self._project(self._step_minv(i, q), v, v_lower, v_upper)
+        return v_next, impulse != 0.0
+
+    def _land(
+        self, i: int, q: np.ndarray, pos_v: np.ndarray, v: np.ndarray, landed: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """After the position update: the dofs the limit stopped sit exactly on it (round-off of
+        pos + h (limit - pos) / h removed), and an inelastic impact leaves them no velocity into it."""
+        at_lower = landed & (np.abs(pos_v - self._lower_v) <= np.abs(pos_v - self._upper_v))
+        at_upper = landed & ~at_lower
+        pos_v = np.where(at_lower, self._lower_v, np.where(at_upper, self._upper_v, pos_v))
+        q = q.copy()
+        q[self._limit_q_idx[landed]] = pos_v[landed]
+        v_lower = np.where(at_lower, 0.0, -np.inf)
+        v_upper = np.where(at_upper, 0.0, np.inf)
+        if np.any(v < v_lower) or np.any(v > v_upper):
+            v, _ = self._project(self._step_minv(i, q), v, v_lower, v_upper)
+        return q, pos_v, v
+
+    def _step_minv(self, i: int, q: np.ndarray) -> np.ndarray:
+        """(M + armature + h D)^-1 at q, full (v-order): the step's inverse inertia, which maps a
+        joint impulse to the velocity change it makes under implicit damping."""
+        model = self._implicit[i] if self._has_damping[i] else self._models[i]
+        minv = pin.computeMinverse(model, self._datas[i], q)
+        minv[self._lower] = minv.T[self._lower]  # Pinocchio fills the upper triangle only
+        return minv
+
+    @staticmethod
+    def _project(
+        minv: np.ndarray, v: np.ndarray, v_lower: np.ndarray, v_upper: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The velocity v + minv p closest to ``v`` in the metric minv^-1 with v_lower <= v + minv p
+        <= v_upper, and the joint impulse p (zero on dofs whose bound is not reached).
+
+        Projected Gauss-Seidel on the impulses: each dof's impulse is the one that brings its own
+        velocity into its bounds given the others'; it converges for the SPD minv. First the closed
+        form for the set of dofs out of bounds now, which is the answer whenever their impulses
+        push each other no further out (one joint at a limit: always).
+        """
+        out = (v < v_lower) | (v > v_upper)
+        impulse = np.zeros_like(v)
+        target = np.clip(v, v_lower, v_upper)
+        impulse[out] = np.linalg.solve(minv[np.ix_(out, out)], (target - v)[out])
+        v_next = v + minv @ impulse
+        # A bound only pushes: up from below (p >= 0), down from above (p <= 0).
+        pulls = ((v < v_lower) & (impulse < 0)) | ((v > v_upper) & (impulse > 0))
+        tol = 1e-12 * (1.0 + np.max(np.abs(target)))
+        if not pulls.any() and np.all((v_next >= v_lower - tol) & (v_next <= v_upper + tol)):
+            return v_next, impulse
+        bounded = np.flatnonzero(np.isfinite(v_lower) | np.isfinite(v_upper))
+        for _ in range(200):
+            previous = impulse.copy()
+            for j in bounded:
+                c = v[j] + minv[j] @ impulse - minv[j, j] * impulse[j]  # dof j's velocity without its own impulse
+                impulse[j] = (min(max(c, v_lower[j]), v_upper[j]) - c) / minv[j, j]
+            if np.max(np.abs(minv @ (impulse - previous))) <= tol:
+                break
+        return v + minv @ impulse, impulse
 
     def state(self) -> JointState:
         return JointState(self._angle.copy(), self._v[:, self._v_idx].copy())

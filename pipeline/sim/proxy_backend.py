@@ -9,8 +9,10 @@ never built with half a profile:
 - an unmodelled payload: a point mass composed into the payload link's inertia;
 - stiction: a joint at rest holds up to stiction_ratio x its Coulomb friction (sliding friction
   stays the plain level), resolved by the same stop-within-a-step rule, so it never chatters;
-- a torque-speed limit: available torque falls linearly to 0 at torque_speed_limit x the URDF
-  velocity limit;
+- a torque-speed limit, the line of a voltage-limited motor: torque in the direction of motion
+  falls linearly from the saturation limit at rest to 0 at torque_speed_limit x the URDF velocity
+  limit (the zero-torque speed) and below 0 beyond it (back-EMF brakes the joint); torque against
+  the motion (braking) stays available up to the saturation limit;
 - first-order motor lag between the commanded and the applied torque;
 - its own integration timestep (robot timestep / timestep_divisor), PD computed at that rate.
 The loop terms (latency, control-period jitter, sensor noise, bias and quantisation) act on the
@@ -46,12 +48,13 @@ class ProxySimulator(PinocchioSimulator):
         self._payload_link = robot.link_names.index(link)
         velocity = np.array([j.velocity_limit for j in robot.joints])[robot.actuated_index]
         # A URDF without velocity limits (0) gets no torque-speed limit.
-        self._knee_speed = np.where(velocity > 0, profile.proxy.torque_speed_limit * velocity, np.inf)
+        zero_torque_speed = np.where(velocity > 0, profile.proxy.torque_speed_limit * velocity, np.inf)
         if profile.proxy.torque_speed_limit == 0:
-            self._knee_speed[:] = np.inf
-        self._speed_limited = bool(np.isfinite(self._knee_speed).any())
-        self._knee_speed_v = np.full(self.model.nv, np.inf)
-        self._knee_speed_v[self._v_idx[robot.actuated_index]] = self._knee_speed
+            zero_torque_speed[:] = np.inf
+        self._speed_limited = bool(np.isfinite(zero_torque_speed).any())
+        self._zero_torque_speed_v = np.full(self.model.nv, np.inf)
+        """Per dof (v-order, rad/s or m/s): the speed at which no driving torque is left."""
+        self._zero_torque_speed_v[self._v_idx[robot.actuated_index]] = zero_torque_speed
         self._motor = np.zeros((num_envs, self.model.nv))
         """Applied torque per dof (v-order), lagging the commanded one."""
         # The parent applied plain nominal parameters; now the profile's world: its physics terms
@@ -79,9 +82,7 @@ class ProxySimulator(PinocchioSimulator):
         com = params.link_com_m(self.robot)[:, self._payload_link]
         jid, placement = self._link_frames[self._payload_link]
         for k, i in enumerate(env_ids):
-            point = pin.Inertia(
-                fraction * mass[k], com[k] + np.asarray(self.profile.proxy.payload_offset_m), np.zeros((3, 3))
-            )
+            point = pin.Inertia(fraction * mass[k], self.profile.proxy.payload_position_m(com[k]), np.zeros((3, 3)))
             for model in (self._models[i], self._implicit[i]):
                 model.inertias[jid] = model.inertias[jid] + placement.act(point)
             self._datas[i] = self._models[i].createData()
@@ -92,13 +93,37 @@ class ProxySimulator(PinocchioSimulator):
         return np.where(at_rest, self.profile.proxy.stiction_ratio, 1.0) * self._friction_v[i]
 
     def _actuator(self, i: int, command_v: np.ndarray, pos_v: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
-        """The Pinocchio actuator law, then the torque-speed limit and first-order motor lag."""
+        """The Pinocchio actuator law (saturated), first-order motor lag, then the torque-speed limit
+        on the applied torque."""
         torque = super()._actuator(i, command_v, pos_v, v, dt)
-        if self._speed_limited:
-            available = self._limit_v[i] * np.clip(1.0 - np.abs(v) / self._knee_speed_v, 0.0, 1.0)
-            torque = np.minimum(np.maximum(torque, -available), available)
         tc = self.profile.proxy.motor_time_constant_s
         if tc > 0:
             self._motor[i] += dt / (tc + dt) * (torque - self._motor[i])
-            return self._motor[i].copy()
+            torque = self._motor[i].copy()
+        if self._speed_limited:
+            torque = self._speed_limit(i, torque, v)
         return torque
+
+    def _speed_limit(self, i: int, torque: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """``torque`` (v-order) within what a voltage-limited motor can apply at speed ``v``.
+
+        The line of a DC motor at its supply voltage: the most torque it gives in the direction of
+        motion is T (1 - |v| / v0) (T the saturation limit, v0 the zero-torque speed), since
+        back-EMF leaves less voltage to push current with the motion. Beyond v0 that bound is
+        negative: back-EMF exceeds the supply, current reverses and the motor brakes whatever the
+        command (down to -T, at 2 v0). Torque against the motion is what a motor brakes with: it
+        stays available up to the saturation limit.
+        The first version capped both directions by clip(1 - |v| / v0, 0, 1): above v0 a joint had no
+        torque at all, even to slow down, and the Panda's joints ran away to 13-45x their URDF
+        velocity limit under constant PD targets of default +-1 rad (moderate and severe profiles;
+        15x under severe at +0.3 rad). Cutting only the driving side at 0 still let the arm's
+        coupling fling joints to 2-4x; with the line no joint passes 1.6 v0 there
+        (tests/sim/test_limits.py prints the numbers).
+        The bound acts on the applied torque, after the lag: it is a limit of the motor, not of the
+        command, so no lagged torque drives past it.
+        """
+        limit = self._limit_v[i]
+        along = np.maximum(limit * (1.0 - np.abs(v) / self._zero_torque_speed_v), -limit)
+        direction = np.sign(v)
+        # At rest (v = 0) the bound is the saturation limit either way, already applied.
+        return np.where(direction != 0, direction * np.minimum(direction * torque, along), torque)

@@ -11,6 +11,12 @@ each is undone here and tested:
 - joint speeds are clamped to 100 rad/s (maxJointVelocity): lifted.
 Coulomb friction is PyBullet's joint friction idiom: a velocity motor with target 0 whose force
 is capped at the friction level.
+Joint position limits need nothing here: loadURDF gives every revolute and prismatic joint with
+lower <= upper a joint-limit constraint, which holds under torque control with the default motors
+disabled (measured: 5e-3 rad past the Panda's joint 4 under a saturated 87 N·m push, 8e-3 m on the
+cart-pole's slider at 20 N, corrected back by ERP within a few steps; a joint the URDF leaves
+unlimited stays so, the physics URDF drops lower = upper = 0 on continuous joints).
+tests/sim/test_limits.py checks it for every registered robot.
 """
 
 from __future__ import annotations
@@ -128,10 +134,11 @@ class PybulletSimulator(Simulator):
         for i, b in enumerate(self.bodies):
             self.client.setJointMotorControlArray(b, self._joints, pb.TORQUE_CONTROL, forces=total[i].tolist())
 
-    def step(self, command: np.ndarray, n_substeps: int | None = None) -> None:
+    def step(self, command: np.ndarray, n_substeps: int | np.ndarray | None = None) -> None:
         command = self._check_command(command)
         idx = self.robot.actuated_index
-        for _ in range(n_substeps or self.robot.decimation):
+        # One physics client steps every environment's body at once.
+        for _ in range(self._common_substeps(n_substeps)):
             s = self.state()
             torque = np.zeros_like(s.joint_pos)
             torque[:, idx] = actuator_torque(self.robot, self.params, command, s.joint_pos, s.joint_vel)

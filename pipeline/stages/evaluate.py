@@ -98,6 +98,15 @@ class Plan:
     episodes: int
     sweep_episodes: int
     seed: int
+    parity: dict
+    """The robot's backend parity table (parity.json), run before any episode."""
+    omitted: dict[str, str]
+    """Robustness sweeps left out because they cannot act on this robot: parameter -> why."""
+
+    @property
+    def parity_override(self) -> bool:
+        """Parity failed and the caller asked for numbers anyway (--allow-parity-failure)."""
+        return not self.parity["passed"]
 
     def jobs(self) -> list[tuple[Domain, int]]:
         return [(d, self.sweep_episodes if d.parameter else self.episodes) for d in self.domains + self.sweep]
@@ -182,10 +191,23 @@ def make_domains(targets, policy_dir: Path, profiles: dict[str, RealityProfile])
     return domains
 
 
-def sweep_domains() -> list[Domain]:
+def sweep_exclusions(robot: robots.Robot, contract: PolicyContract) -> dict[str, str]:
+    """Robustness parameters that cannot act on this robot and task, with the reason: a sweep of
+    one would draw a flat "robust" line that says nothing."""
+    out = {}
+    if robot.actuator_kind != "pd":
+        out["pd_gain_error"] = f"'{robot.name}' is torque-driven: PD gains do not act on it"
+    if not np.any(contract.noise_std() > 0):
+        out["noise_scale"] = f"task '{contract.task}' declares no sensor noise to scale"
+    return out
+
+
+def sweep_domains(omitted: dict[str, str] | None = None) -> list[Domain]:
     nominal = PROFILES["nominal"]
     out = []
     for parameter, severities in ROBUSTNESS_GRID.items():
+        if parameter in (omitted or {}):
+            continue
         for severity in severities:
             profile = dataclasses.replace(nominal.with_value(parameter, severity), name=f"{parameter}={severity:g}")
             out.append(Domain(f"sweep-{parameter}", "proxy", NO_RANDOMIZATION, profile, parameter, float(severity)))
@@ -200,16 +222,26 @@ def plan(
     sweeps: bool,
     sweep_episodes: int,
     profiles_file: Path | None,
+    allow_parity_failure: bool = False,
 ) -> Plan:
-    """Check the inputs (policy, contract, targets, profiles) and list the domains to run."""
+    """Check the inputs (policy, contract, targets, profiles), prove the interface (backend parity;
+    a failure refuses the evaluation unless ``allow_parity_failure``), and list the domains to run."""
     policy_dir = Path(policy_dir)
     if episodes < 1 or sweep_episodes < 1:
         raise StageError("--episodes and --sweep-episodes must be at least 1")
     _, contract = load_policy(policy_dir)
     robot, task = check_contract(contract)
     domains = make_domains(targets, policy_dir, load_profiles(profiles_file))
-    sweep = sweep_domains() if sweeps else []
-    return Plan(policy_dir, contract, robot, task, domains, sweep, episodes, sweep_episodes, seed)
+    omitted = sweep_exclusions(robot, contract) if sweeps else {}
+    sweep = sweep_domains(omitted) if sweeps else []
+    parity = parity_json(robot, run_parity(robot))
+    if not parity["passed"] and not allow_parity_failure:
+        failed = [f"{r['condition']} {r['check']} {'-'.join(r['pair'])}" for r in parity["rows"] if not r["passed"]]
+        raise StageError(
+            f"backend parity fails for robot '{robot.name}' ({', '.join(failed)}): a gap would measure the "
+            "interface, not the physics; see `python -m pipeline parity`, or pass --allow-parity-failure"
+        )
+    return Plan(policy_dir, contract, robot, task, domains, sweep, episodes, sweep_episodes, seed, parity, omitted)
 
 
 # --- running episodes (in this process or on a pool: each domain is seeded, so results do not
@@ -353,22 +385,19 @@ def _target_summary(source: pd.DataFrame, target: pd.DataFrame, rng) -> dict:
     }
 
 
-def _robustness(table: pd.DataFrame) -> dict:
+def _robustness(table: pd.DataFrame, rng: np.random.Generator) -> dict:
+    """Per swept parameter: each point's mean score with a CI, the AUC, the breaking point with a CI."""
     curves = {}
     for parameter, severities in ROBUSTNESS_GRID.items():
         rows = table[table["domain"] == f"sweep-{parameter}"]
         if rows.empty:
             continue
-        means = [float(rows[rows["severity"] == s]["normalised_score"].mean()) for s in severities]
-        curves[parameter] = {
-            "severities": list(severities),
-            "mean_scores": means,
-            **metrics.robustness_summary(severities, means),
-        }
+        scores = [rows[rows["severity"] == s].sort_values("episode")["normalised_score"].to_numpy() for s in severities]
+        curves[parameter] = {"severities": list(severities), **metrics.robustness_curve(severities, scores, rng)}
     return curves
 
 
-def summarise(plan: Plan, results: Results, parity_passed: bool) -> EvaluationSummary:
+def summarise(plan: Plan, results: Results) -> EvaluationSummary:
     """Per target: score and success with CIs, the gap and ratio with paired-bootstrap CIs; robustness
     curves; open-loop replay errors."""
     table = results.table
@@ -388,25 +417,27 @@ def summarise(plan: Plan, results: Results, parity_passed: bool) -> EvaluationSu
             "success": metrics.wilson_interval(int(source["success"].sum()), len(source)).as_dict(),
         },
         "targets": {d.name: _target_summary(source, table[table["domain"] == d.name], rng) for d in plan.domains[1:]},
-        "robustness": _robustness(table),
+        "robustness": _robustness(table, rng),
         "replay_rms": {},
     }
+    if plan.omitted:
+        summary["robustness_omitted"] = dict(plan.omitted)
     if results.recorded is not None:
         start, actions = results.recorded
         for backend, profile in (("pybullet", None), ("proxy", PROFILES["nominal"])):
             summary["replay_rms"][backend] = replay_rms(
                 plan.task, plan.robot, plan.contract, start, actions, backend, profile
             )
-    summary["parity_passed"] = parity_passed
+    summary["parity_passed"] = plan.parity["passed"]
+    if plan.parity_override:
+        summary["parity_override"] = True
     return EvaluationSummary.from_dict(summary)
 
 
-def write(
-    plan: Plan, results: Results, summary: EvaluationSummary, parity: dict, out_dir: Path, wall_time_s: float
-) -> None:
+def write(plan: Plan, results: Results, summary: EvaluationSummary, out_dir: Path, wall_time_s: float) -> None:
     """The evaluate folder, through a temporary folder renamed at the end."""
     with atomic_output(out_dir) as tmp:
-        write_evaluation(tmp, summary, results.table, results.trajectories, parity)
+        write_evaluation(tmp, summary, results.table, results.trajectories, plan.parity)
         if plan.robot.urdf.path is not None:
             shutil.copyfile(plan.robot.urdf.path, tmp / "robot.urdf")
         write_manifest(
@@ -434,16 +465,19 @@ def evaluate(
     profiles_file: Path | None = None,
     progress: bool = True,
     workers: int | None = None,
+    allow_parity_failure: bool = False,
 ) -> dict:
-    """Evaluate the policy in ``policy_dir`` in every target into ``out_dir``; returns summary.json's content."""
+    """Evaluate the policy in ``policy_dir`` in every target into ``out_dir``; returns summary.json's content.
+
+    The interface is proved before a gap is reported: the robot's backend parity runs first and a
+    failure refuses the evaluation (StageError) unless ``allow_parity_failure``, which the summary
+    records (``parity_override``) so that the report flags every row and the gate fails it."""
     out_dir = Path(out_dir)
-    the_plan = plan(policy_dir, targets, episodes, seed, sweeps, sweep_episodes, profiles_file)
     if out_dir.exists():
         raise StageError(f"{out_dir} already exists; choose another --out or delete it")
     started = time.perf_counter()
+    the_plan = plan(policy_dir, targets, episodes, seed, sweeps, sweep_episodes, profiles_file, allow_parity_failure)
     results = run(the_plan, workers, progress)
-    # The interface is proved before a gap is reported: the parity table travels with the numbers.
-    parity = parity_json(the_plan.robot, run_parity(the_plan.robot))
-    summary = summarise(the_plan, results, parity["passed"])
-    write(the_plan, results, summary, parity, out_dir, time.perf_counter() - started)
+    summary = summarise(the_plan, results)
+    write(the_plan, results, summary, out_dir, time.perf_counter() - started)
     return summary.to_file_dict()

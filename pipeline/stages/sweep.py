@@ -138,9 +138,54 @@ def _records(config: Config, todo: list[Cell], out: Path, executor: str, address
             yield record
 
 
+def _crossed_scores(rows: pd.DataFrame, domain: str) -> pd.DataFrame:
+    """One domain's normalised scores as a (seed, episode) table: a row per policy, a column per
+    episode index (the same start for every policy: every cell is evaluated with the same seed)."""
+    picked = rows[rows["domain"] == domain]
+    return picked.pivot_table(index="seed", columns="episode", values="normalised_score", aggfunc="mean")
+
+
+def _level_gap(rows: pd.DataFrame, target: str) -> dict | None:
+    """The gap of one level to one target over its seeds and the episodes every seed has in both
+    domains, with the crossed-design CI (:func:`pipeline.metrics.crossed_gap`)."""
+    source, tgt = _crossed_scores(rows, SOURCE_DOMAIN), _crossed_scores(rows, target)
+    seeds = source.index.intersection(tgt.index)
+    source, tgt = source.loc[seeds], tgt.loc[seeds]
+    episodes = source.columns[source.notna().all()].intersection(tgt.columns[tgt.notna().all()])
+    if not len(seeds) or not len(episodes):
+        return None
+    success = rows[rows["domain"] == target]["success"]
+    return {
+        "gap": metrics.crossed_gap(source[episodes].to_numpy(), tgt[episodes].to_numpy()).as_dict(),
+        "seeds": len(seeds),
+        "target_success": metrics.wilson_interval(int(success.sum()), len(success)).as_dict(),
+        "episodes": len(episodes),
+    }
+
+
+CORRELATIONS = {"pearson": metrics.pearson, "spearman": metrics.spearman, "mmrv": metrics.mmrv}
+"""The sim-to-target statistics of a sweep, in the order of its summary's correlation record."""
+
+
+def _correlation(policies: pd.DataFrame, target: str, rng: np.random.Generator) -> dict:
+    """Source against target mean score over the policies that have both, with bootstrap CIs over
+    policies for SRCC, Pearson and MMRV."""
+    both = policies[[SOURCE_DOMAIN, target]].dropna()
+    s, t = both[SOURCE_DOMAIN].to_numpy(), both[target].to_numpy()
+    intervals = {name: metrics.policy_bootstrap(s, t, f, rng) for name, f in CORRELATIONS.items()}
+    return {
+        "policies": len(s),
+        **{name: est.value for name, est in intervals.items()},
+        "source_scores": dict(zip(both.index, s.tolist(), strict=True)),
+        "target_scores": dict(zip(both.index, t.tolist(), strict=True)),
+        **{f"{name}_ci": est.as_dict() for name, est in intervals.items()},
+    }
+
+
 def analyse(table: pd.DataFrame, cells: list[Cell], seed: int = 0) -> dict:
-    """Per level and target: the gap with a CI across seeds and episodes; per target: how well
-    source scores rank the sweep's policies as the target does."""
+    """Per level and target: the gap with a CI across seeds and episodes (crossed: the same episodes
+    for every seed); per target: how well source scores rank the sweep's policies as the target
+    does (SRCC, Pearson, MMRV, each with a bootstrap CI over policies)."""
     rng = np.random.default_rng(seed)
     if "parameter" in table:  # robustness-sweep points have their own curves, not gaps
         table = table[table["parameter"] == ""]
@@ -148,34 +193,10 @@ def analyse(table: pd.DataFrame, cells: list[Cell], seed: int = 0) -> dict:
     per_level = {}
     for level in dict.fromkeys(str(c.level) for c in cells):
         rows = table[table["level"] == level]
-        per_level[level] = {}
-        for target in targets:
-            pairs = []
-            for _, group in rows.groupby("seed"):
-                source = group[group["domain"] == SOURCE_DOMAIN].sort_values("episode")["normalised_score"].to_numpy()
-                tgt = group[group["domain"] == target].sort_values("episode")["normalised_score"].to_numpy()
-                if len(source) and len(source) == len(tgt):
-                    pairs.append((source, tgt))
-            if pairs:
-                success = rows[rows["domain"] == target]["success"]
-                per_level[level][target] = {
-                    "gap": metrics.hierarchical_gap(pairs, rng).as_dict(),
-                    "seeds": len(pairs),
-                    "target_success": metrics.wilson_interval(int(success.sum()), len(success)).as_dict(),
-                }
+        gaps = {target: _level_gap(rows, target) for target in targets}
+        per_level[level] = {target: gap for target, gap in gaps.items() if gap is not None}
     policies = table.groupby(["cell", "domain"])["normalised_score"].mean().unstack()
-    correlation = {}
-    for target in targets:
-        s, t = policies[SOURCE_DOMAIN].to_numpy(), policies[target].to_numpy()
-        correlation[target] = {
-            "policies": len(s),
-            "pearson": metrics.pearson(s, t),
-            "spearman": metrics.spearman(s, t),
-            "mmrv": metrics.mmrv(s, t),
-            "source_scores": dict(zip(policies.index, s.tolist(), strict=True)),
-            "target_scores": dict(zip(policies.index, t.tolist(), strict=True)),
-        }
-    return {"levels": per_level, "correlation": correlation}
+    return {"levels": per_level, "correlation": {target: _correlation(policies, target, rng) for target in targets}}
 
 
 def sweep(

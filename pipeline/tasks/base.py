@@ -37,6 +37,11 @@ class Task(ABC):
     """'final': in the success condition for the whole final window (and never failed);
     'any': in the success condition at some step."""
     goal_size: int = 0
+    encoder_term: str = ""
+    """The observation term that is the joint-position reading (raw = q - offset, one value per
+    joint, in canonical order), or '' for none. Its noise and bias are the encoder's error: the
+    environment adds them to the joint positions before ``terms`` is called, so every term derived
+    from joint positions (forward kinematics, say) sees the same error as the reading itself."""
 
     def __init__(self, robot: Robot):
         if robot.name != self.robot_name:
@@ -99,7 +104,18 @@ class Task(ABC):
             action_scale=tuple(float(v) for v in scale),
             action_offset=tuple(float(v) for v in offset),
             action_clip=1.0,
+            target_limits=self.target_limits(),
         )
+
+    def target_limits(self) -> tuple[tuple[float, float], ...]:
+        """PD robots: the actuated joints' (lower, upper) position limits, which the contract clips
+        targets to (a target past a limit only presses the joint into its end stop); () for torque
+        robots."""
+        r = self.robot
+        if r.actuator_kind != "pd":
+            return ()
+        lower, upper = r.position_limits()
+        return tuple((float(lower[k]), float(upper[k])) for k in r.actuated_index)
 
 
 def term(name: str, scale, noise_std) -> ObsTerm:

@@ -21,6 +21,9 @@ class PandaReach(Task):
     episode_length_s = 3.0
     success_window_s = 0.2
     goal_size = 3
+    encoder_term = "joint_pos_rel"
+    """The flange position is forward kinematics of the measured (noisy, biased, quantised) joint
+    positions: sensor errors reach the task-relevant signal, as on a real arm."""
     success_distance_m = 0.02
     action_range_rad = 1.0
     """PD targets span +-1 rad around the default pose."""

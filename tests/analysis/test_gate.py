@@ -3,6 +3,9 @@ fallen source success, and not on noise."""
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -34,8 +37,9 @@ def _target(source: np.ndarray, scores: np.ndarray, threshold: float, rng) -> Ta
     )
 
 
-def evaluation(source: np.ndarray, targets: dict[str, np.ndarray], seed: int = 0, threshold=0.5):
-    """(summary, episodes) of an evaluation with these per-episode scores: the gate's records."""
+def evaluation(source: np.ndarray, targets: dict[str, np.ndarray], seed: int = 0, threshold=0.5, **fields):
+    """(summary, episodes) of an evaluation with these per-episode scores: the gate's records
+    (``fields``: more EvaluationSummary fields, e.g. parity_override)."""
     rng = np.random.default_rng(seed)
     frames = []
     for domain, scores in {"mujoco": source, **targets}.items():
@@ -64,6 +68,7 @@ def evaluation(source: np.ndarray, targets: dict[str, np.ndarray], seed: int = 0
         targets={name: _target(source, scores, threshold, rng) for name, scores in targets.items()},
         robustness={},
         replay_rms={},
+        **fields,
     )
     return summary, pd.concat(frames, ignore_index=True)
 
@@ -120,11 +125,97 @@ def test_unpaired_episode_counts_are_refused(baseline):
         compare(baseline, *evaluation(source[:30], {k: v[:30] for k, v in targets.items()}), origin="runs/x/eval")
 
 
-def test_a_missing_target_regresses_and_a_new_one_is_noted(baseline):
+def test_a_missing_target_regresses(baseline):
     source, targets = draw(0)
-    result = compare(baseline, *evaluation(source, {"pybullet": targets["proxy-mild"]}))
-    assert not result.passed and result.rows[0].reason == "target missing"
-    assert "target pybullet has no baseline yet" in result.notes
+    result = compare(baseline, *evaluation(source, {"pybullet": targets["proxy-mild"]}), allow_new_targets=True)
+    assert not result.passed and result.rows[0].reason == "proxy-mild: target missing from the evaluation"
+    assert "target pybullet has no baseline yet (allowed: --allow-new-targets)" in result.notes
+
+
+def test_a_new_target_fails_unless_allowed(baseline):
+    """A target the baseline lacks is unchecked: HEAD only noted it and passed."""
+    source, targets = draw(0)
+    both = {**targets, "pybullet": targets["proxy-mild"]}
+    result = compare(baseline, *evaluation(source, both))
+    assert not result.passed
+    [failure] = result.failures
+    assert failure.startswith("synthetic: pybullet: new target with no baseline") and "--allow-new-targets" in failure
+    assert compare(baseline, *evaluation(source, both), allow_new_targets=True).passed
+
+
+def test_a_nan_score_fails_naming_the_target(baseline):
+    """HEAD: a NaN score made the increase NaN, and NaN > delta is false: the target passed."""
+    source, targets = draw(0)
+    broken = targets["proxy-mild"].copy()
+    broken[7] = np.nan
+    result = compare(baseline, *evaluation(source, {"proxy-mild": broken}))
+    assert not result.passed and result.rows[0].regressed
+    assert result.rows[0].reason == "proxy-mild: 1 of 60 of its scores are NaN or infinite: the gap cannot be compared"
+
+
+def test_a_nan_source_success_fails(baseline):
+    """HEAD: NaN < floor is false, so a NaN source success passed."""
+    summary, episodes = evaluation(*draw(0))
+    nan = dataclasses.replace(summary.source, success=metrics.Estimate(math.nan, math.nan, math.nan))
+    result = compare(baseline, dataclasses.replace(summary, source=nan), episodes)
+    assert not result.passed and result.source_regressed
+    assert "synthetic: source success is NaN: nothing to hold against the floor" in result.failures
+
+
+def test_a_target_with_another_episode_count_fails_naming_it(baseline):
+    """HEAD: one target episode broadcast against the baseline's 60 and was compared as if paired."""
+    source, targets = draw(0)
+    summary, episodes = evaluation(source, targets)
+    one = episodes[(episodes["domain"] != "proxy-mild") | (episodes["episode"] == 0)]
+    result = compare(baseline, summary, one)
+    assert not result.passed and result.rows[0].regressed
+    assert result.rows[0].reason.startswith("proxy-mild: 1 episodes, the baseline 60")
+
+
+def test_a_baseline_whose_source_never_succeeded_fails(baseline):
+    """A source success of 0 gives a floor of 0, which nothing falls below: HEAD's acrobot baseline
+    could never fail its source. Such a baseline fails the gate, naming the experiment."""
+    zero = dataclasses.replace(baseline, source=dataclasses.replace(baseline.source, success=0.0, success_floor=0.0))
+    result = compare(zero, *evaluation(*draw(0)))
+    assert not result.passed
+    assert any(f.startswith("synthetic: the baseline's source success 0% gives a floor of 0%") for f in result.failures)
+
+
+def test_an_evaluation_reported_over_a_failed_parity_check_fails(baseline):
+    """parity_override (evaluate --allow-parity-failure) fails the gate, naming the experiment."""
+    result = compare(baseline, *evaluation(*draw(0), parity_override=True))
+    assert not result.passed and all(not r.regressed for r in result.rows)
+    assert result.failures == [
+        "synthetic: backend parity failed and the gaps were reported anyway (--allow-parity-failure): "
+        "numbers not trustworthy"
+    ]
+    assert "**failed**: synthetic: backend parity failed" in format_markdown([result])
+    assert compare(baseline, *evaluation(*draw(0), parity_override=False)).passed
+
+
+def _standardised(rng, n: int) -> np.ndarray:
+    z = rng.standard_normal(n)
+    return (z - z.mean()) / z.std()
+
+
+def test_the_lower_bound_decides_when_the_increase_exceeds_delta(baseline):
+    """The same increase (0.08 > delta) passes when the per-episode differences are noisy (the
+    one-sided bound reaches below 0) and fails when they are tight. It passes on HEAD too (the rule
+    was right there); it catches a gate that decides on the increase alone."""
+    assert DELTA < 0.08
+    rng = np.random.default_rng(9)
+    z = _standardised(rng, EPISODES)
+    base_source = np.asarray(baseline.source.scores)
+    base_target = np.asarray(baseline.targets["proxy-mild"].scores)
+    rows = {}
+    for spread in (0.5, 0.01):
+        # gap_i = baseline gap_i + 0.08 + spread * z_i: mean increase exactly 0.08 either way
+        target = base_target - 0.08 - spread * z
+        rows[spread] = compare(baseline, *evaluation(base_source, {"proxy-mild": target})).rows[0]
+    noisy, tight = rows[0.5], rows[0.01]
+    assert noisy.increase == pytest.approx(0.08) and tight.increase == pytest.approx(0.08)
+    assert noisy.lower_bound <= 0 and not noisy.regressed
+    assert tight.lower_bound > 0 and tight.regressed
 
 
 def test_the_baseline_keeps_rounded_scores_and_a_floor():

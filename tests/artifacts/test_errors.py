@@ -13,7 +13,7 @@ import pytest
 from pipeline import artifacts
 from pipeline.artifacts import SCHEMA_VERSION_KEY, ArtifactError, TrainConfig
 from pipeline.cli import main
-from pipeline.stages.regress import baseline
+from pipeline.gate import make_baseline
 from tests.support import REPO
 
 BASELINE = REPO / "reports" / "baselines" / "cartpole-regress.json"
@@ -95,12 +95,56 @@ def test_missing_files(eval_copy):
         artifacts.read_parity(eval_copy)
 
 
+LATER_CURVE_KEYS = ("ci_low", "ci_high", "breaking_point_ci")
+
+
+def _as_old(data: dict) -> None:
+    """A summary as written before the report stage (no experiment name, no parity verdict) and
+    before issue 12 (no parity override, no omitted sweeps, robustness curves without intervals)."""
+    for name in ("experiment", "parity_passed", "parity_override", "robustness_omitted"):
+        data.pop(name, None)
+    for curve in data["robustness"].values():
+        for name in LATER_CURVE_KEYS:
+            curve.pop(name, None)
+
+
 def test_an_old_summary_without_the_later_keys_still_reads(eval_copy):
-    """Evaluations from before the report stage had no experiment name and no parity verdict."""
-    _edit(eval_copy / "summary.json", lambda d: [d.pop("experiment"), d.pop("parity_passed")])
+    _edit(eval_copy / "summary.json", _as_old)
     summary = artifacts.read_evaluation_summary(eval_copy)
     assert summary.experiment is None and summary.parity_passed is None and summary.name == summary.task
     assert "experiment" not in summary.to_dict() and "parity_passed" not in summary.to_dict()
+    # absent means false and none
+    assert summary.parity_overridden is False and summary.omitted_sweeps == {}
+    assert "parity_override" not in summary.to_dict() and "robustness_omitted" not in summary.to_dict()
+    assert summary.robustness, "the fixture evaluation has robustness sweeps"
+    for curve in summary.robustness.values():
+        assert curve.ci_low is None and curve.breaking_point_ci is None
+        assert not set(LATER_CURVE_KEYS) & set(curve.to_dict())
+
+
+@pytest.mark.parametrize(
+    ("change", "field", "problem"),
+    [
+        (lambda d: d.update(parity_override="yes"), "parity_override", "expected true or false, got 'yes'"),
+        (
+            lambda d: d.update(robustness_omitted={"pd_gain_error": 3}),
+            "robustness_omitted.pd_gain_error",
+            "expected a string, got 3",
+        ),
+        (
+            lambda d: next(iter(d["robustness"].values())).update(breaking_point_ci={"low": 0.1, "high": None}),
+            "breaking_point_ci.no_break_fraction",
+            "missing",
+        ),
+    ],
+)
+def test_the_issue_12_keys_are_read_strictly(eval_copy, change, field, problem):
+    """The new keys are typed like the old ones: a wrong value names the file and the field."""
+    path = eval_copy / "summary.json"
+    _edit(path, change)
+    with pytest.raises(ArtifactError) as exc:
+        artifacts.read_evaluation_summary(eval_copy)
+    assert str(exc.value).startswith(f"{path}: ") and str(exc.value).endswith(f"{field}: {problem}")
 
 
 VERSIONED = [
@@ -138,7 +182,10 @@ def test_schema_version(cls, kind, evaluated, policy_dir, tmp_path):
 
 def test_a_newer_committed_baseline_is_refused_by_the_gate(evaluated, tmp_path, capsys):
     baselines = tmp_path / "baselines"
-    [(path, _)] = baseline([evaluated[0]], baselines)
+    # written directly: `baseline` refuses the fixture policy, which succeeds in no source episode
+    record = make_baseline(artifacts.read_evaluation_summary(evaluated[0]), artifacts.read_episodes(evaluated[0]))
+    path = artifacts.baseline_path(baselines, record.experiment)
+    artifacts.write_baseline(path, record)
     _edit(path, lambda d: d.update({SCHEMA_VERSION_KEY: 7}))
     assert main(["regress", "--eval", str(evaluated[0]), "--baselines", str(baselines)]) == 2
     assert f"{path}: schema_version: version 7 is newer" in capsys.readouterr().err

@@ -62,6 +62,34 @@ def test_evaluation_records_round_trip(evaluated):
     assert parity == artifacts.read_parity(eval_dir) and parity.passed == summary.parity_passed
 
 
+def test_the_issue_12_summary_keys_round_trip(evaluated):
+    """parity_override, robustness_omitted and the robustness curves' intervals (written by the
+    evaluate stage through metrics.robustness_curve) are record fields: they read, compare and
+    write back exactly (HEAD's records refused them as unknown keys)."""
+    import numpy as np
+
+    from pipeline import metrics
+
+    eval_dir, _ = evaluated
+    data = _stage_json(eval_dir / "summary.json")
+    episodes = artifacts.read_episodes(eval_dir)
+    rng = np.random.default_rng(0)
+    for parameter, curve in data["robustness"].items():
+        rows = episodes[episodes["domain"] == f"sweep-{parameter}"]
+        points = [
+            rows[rows["severity"] == s].sort_values("episode")["normalised_score"].to_numpy()
+            for s in curve["severities"]
+        ]
+        data["robustness"][parameter] = metrics.robustness_curve(curve["severities"], points, rng)
+    data.pop("robustness_omitted", None)  # the record's key order: parity_override first
+    data["parity_override"] = True
+    data["robustness_omitted"] = {"pd_gain_error": "'cartpole' is torque-driven: PD gains do not act on it"}
+    summary = assert_round_trip(EvaluationSummary, data)
+    assert summary.parity_overridden and summary.omitted_sweeps == data["robustness_omitted"]
+    curve = next(iter(summary.robustness.values()))
+    assert len(curve.ci_low) == len(curve.severities) and curve.breaking_point_ci.no_break_fraction >= 0
+
+
 def test_episode_and_trajectory_columns_are_the_stage_tables(evaluated):
     eval_dir, _ = evaluated
     episodes = artifacts.read_episodes(eval_dir)

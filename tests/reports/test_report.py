@@ -21,7 +21,7 @@ from pipeline.stages.evaluate import evaluate
 from pipeline.stages.regress import baseline as write_baselines
 from pipeline.stages.sweep import Cell, analyse
 from reports.build import report
-from reports.render import environment, render
+from reports.render import environment, format_number, render
 from tests.support import REPO
 
 SECTIONS = ("headline", "gaps", "robustness", "training", "correlation", "parity", "trajectories", "provenance")
@@ -218,8 +218,9 @@ def test_report_renders_in_headless_chromium(sweep_dir, tmp_path):
         [
             f"DR level {level}",
             target,
-            f"{t['gap']['value']:+.3f}",
-            f"[{t['gap']['ci_low']:+.3f}, {t['gap']['ci_high']:+.3f}]",
+            format_number(t["gap"]["value"], 3, True),
+            # a level with one seed has no interval over seeds: NaN bounds, shown as n/a
+            f"[{format_number(t['gap']['ci_low'], 3, True)}, {format_number(t['gap']['ci_high'], 3, True)}]",
         ]
         for level, targets in summary["levels"].items()
         for target, t in targets.items()
@@ -229,8 +230,28 @@ def test_report_renders_in_headless_chromium(sweep_dir, tmp_path):
     assert SCREENSHOT.stat().st_size > 10_000
 
 
+def _edit(path: Path, change) -> None:
+    data = json.loads(path.read_text())
+    change(data)
+    path.write_text(json.dumps(data))
+
+
+def _copy(eval_dir: Path, out: Path, change=None) -> Path:
+    shutil.copytree(eval_dir, out)
+    if change is not None:
+        _edit(out / "summary.json", change)
+    return out
+
+
+def _learned(data: dict) -> None:
+    """As if the fixture policy (2 PPO iterations, no successful episode) had learned its task:
+    `baseline` refuses a policy below its success threshold."""
+    data["source"]["success"] = {"value": 1.0, "ci_low": 0.9, "ci_high": 1.0}
+
+
 def test_headline_passes_or_fails_against_a_committed_baseline(evaluated, tmp_path):
-    eval_dir, summary = evaluated
+    summary = evaluated[1]
+    eval_dir = _copy(evaluated[0], tmp_path / "eval", _learned)
     baselines = tmp_path / "baselines"
     [(path, _)] = write_baselines([eval_dir], baselines)
     assert path == baselines / f"{summary['experiment']}.json"
@@ -243,6 +264,99 @@ def test_headline_passes_or_fails_against_a_committed_baseline(evaluated, tmp_pa
     assert html.count('<span class="fail"') == 1 and 'data-target="pybullet"' in html
     headline = json.loads((tmp_path / "strict" / "report.json").read_text())["headline"]
     assert [r["target"] for r in headline if r["baseline"] == "fail"] == ["pybullet"]
+
+
+def test_a_gap_without_an_interval_gets_no_verdict_it_cannot_support():
+    """A DR level with one seed has NaN bounds (no spread over seeds is estimable): HEAD called such a
+    small gap "degrades"; the verdict is "unknown" unless the gap alone fails."""
+    from reports.tables import verdict
+
+    nan = float("nan")
+    assert verdict({"value": 0.1, "ci_low": nan, "ci_high": nan}) == "unknown"
+    assert verdict({"value": 0.01, "ci_low": nan, "ci_high": nan}) == "unknown"
+    assert verdict({"value": 0.3, "ci_low": nan, "ci_high": nan}) == "fails to transfer"
+    assert verdict({"value": 0.01, "ci_low": -0.01, "ci_high": 0.03}) == "transfers"
+    assert verdict({"value": 0.1, "ci_low": 0.05, "ci_high": 0.15}) == "degrades"
+
+
+def _headline(report_dir: Path) -> list[dict]:
+    return json.loads((report_dir / "report.json").read_text())["headline"]
+
+
+def test_every_row_of_a_parity_overridden_evaluation_is_flagged(evaluated, policy_dir, tmp_path):
+    """An evaluation reported with --allow-parity-failure: every headline row says so, and so does
+    every row of a sweep level one of whose cells was (HEAD showed them as trustworthy numbers)."""
+    overridden = _copy(evaluated[0], tmp_path / "eval", lambda d: d.update(parity_override=True))
+    html = report([overridden], tmp_path / "r", baselines_dir=None, recording=False).read_text()
+    rows = _headline(tmp_path / "r")
+    assert rows and all(r["flag"] == "parity failed: numbers not trustworthy" for r in rows)
+    assert html.count('<span class="fail flag">parity failed: numbers not trustworthy</span>') == len(rows)
+    clean = report([evaluated[0]], tmp_path / "clean", baselines_dir=None, recording=False).read_text()
+    assert all(r["flag"] == "" for r in _headline(tmp_path / "clean")) and 'class="fail flag"' not in clean
+
+    cells = [("none", 1, evaluated[0]), ("low", 1, overridden), ("low", 2, evaluated[0])]
+    sweep = make_sweep(tmp_path / "sweep", cells, policy_dir)
+    report([sweep], tmp_path / "rs", baselines_dir=None, recording=False)
+    flags = {(r["scope"], r["flag"]) for r in _headline(tmp_path / "rs")}
+    assert flags == {("DR level none", ""), ("DR level low", "parity failed: numbers not trustworthy")}
+
+
+def _robustness_traces(html: str) -> list[dict]:
+    figures = json.loads(re.search(r'id="figure-data">(.*?)</script>', html, re.S).group(1))
+    return json.loads(figures["robustness"])["data"]
+
+
+def test_robustness_figure_shows_point_bands_the_breaking_interval_and_omitted_sweeps(evaluated, tmp_path):
+    """Each curve has its per-point 95 % CI band (from the summary's ci_low/ci_high), the breaking
+    point's CI is drawn where it exists, and sweeps left out are named with their reasons under the
+    figure (HEAD drew bare lines and said nothing of omitted sweeps)."""
+    import numpy as np
+
+    from pipeline import metrics
+
+    episodes = pd.read_parquet(evaluated[0] / "episodes.parquet")
+
+    def with_intervals(data):
+        for parameter, curve in data["robustness"].items():
+            rows = episodes[episodes["domain"] == f"sweep-{parameter}"]
+            points = [rows[rows["severity"] == s]["normalised_score"].to_numpy() for s in curve["severities"]]
+            data["robustness"][parameter] = metrics.robustness_curve(
+                curve["severities"], points, np.random.default_rng(0)
+            )
+        # one curve whose breaking point has an interval, whatever the tiny policy scored
+        first = next(iter(data["robustness"].values()))
+        first["breaking_point_ci"] = {"low": first["severities"][1], "high": None, "no_break_fraction": 0.3}
+        data["robustness_omitted"] = {"pd_gain_error": "'cartpole' is torque-driven: PD gains do not act on it"}
+
+    eval_dir = _copy(evaluated[0], tmp_path / "eval", with_intervals)
+    summary = json.loads((eval_dir / "summary.json").read_text())
+    html = report([eval_dir], tmp_path / "r", baselines_dir=None, recording=False).read_text()
+    traces = _robustness_traces(html)
+    bands = [t for t in traces if t.get("fill") == "toself"]
+    assert len(bands) == len(summary["robustness"])
+    for band, curve in zip(bands, summary["robustness"].values(), strict=True):
+        n = len(curve["severities"])
+        assert band["y"][:n] == pytest.approx(curve["ci_high"]) and band["y"][n:] == pytest.approx(
+            curve["ci_low"][::-1]
+        )
+    first = next(iter(summary["robustness"].values()))
+    # in the first parameter's panel (plotly's first subplot axes are "x" and "y")
+    [interval] = [t for t in traces if t["name"].endswith("breaking point 95 % CI") and t["xaxis"] == "x"]
+    assert interval["x"] == [first["severities"][1], first["severities"][-1]]  # high beyond the grid: to its end
+    assert "beyond the grid" in interval["hovertemplate"]
+    assert interval["y"] == pytest.approx([metrics.BREAKING_FRACTION * first["nominal_score"]] * 2)
+    sentence = re.search(r'<p class="note" id="robustness-omitted">(.*?)</p>', html, re.S).group(1)
+    assert "<code>pd_gain_error</code>" in sentence and "torque-driven: PD gains do not act on it" in sentence
+
+
+def test_robustness_bands_of_older_outputs_and_of_several_seeds(evaluated, sweep_dir, tmp_path):
+    """Summaries without intervals get them from their episodes; a DR level's seeds get the crossed
+    seeds x episodes interval at each point."""
+    html = report([evaluated[0]], tmp_path / "r", baselines_dir=None, recording=False).read_text()
+    assert len([t for t in _robustness_traces(html) if t.get("fill") == "toself"]) == len(evaluated[1]["robustness"])
+    html = report([sweep_dir], tmp_path / "rs", baselines_dir=None, recording=False).read_text()
+    bands = {t["name"] for t in _robustness_traces(html) if t.get("fill") == "toself"}
+    assert bands == {"DR level none 95 % CI", "DR level low 95 % CI"}
 
 
 def _imports(path: Path) -> set[str]:

@@ -135,3 +135,21 @@ def test_wrong_shapes_are_refused(backend):
         sim.step(np.zeros((2, 2)))
     with pytest.raises(ValueError, match="state has shapes"):
         sim.reset(JointState(np.zeros((1, 2)), np.zeros((1, 2))))
+
+
+@pytest.mark.parametrize("backend", ["pinocchio", "proxy"])
+def test_per_environment_substeps_step_each_environment_for_its_own_count(backend):
+    """``step(command, n_substeps)`` with one count per environment (control-period jitter) steps
+    environment i exactly as a lone step of n_substeps[i] would. Catches a backend that takes only
+    one count for all (HEAD: an array of counts raised a numpy truth-value error)."""
+    robot = robots.load("cartpole")
+    counts = np.array([7, 10, 13])
+    command = _random_commands(robot, 1, 0)[0]
+    sim = make_simulator(backend, robot, N)
+    sim.reset(_start(robot))
+    sim.step(command, counts)
+    for i, count in enumerate(counts):
+        alone = make_simulator(backend, robot, N)
+        alone.reset(_start(robot))
+        alone.step(command, int(count))
+        np.testing.assert_array_equal(sim.state().joint_pos[i], alone.state().joint_pos[i])

@@ -25,7 +25,11 @@ def _failures(rows):
 def test_parity_passes_for_every_registered_robot(name):
     robot = robots.load(name)
     rows = run_parity(robot, samples=16)
-    assert len(rows) == 12
+    lower, upper = robot.position_limits()
+    limited = np.isfinite(lower[robot.actuated_index]).any() or np.isfinite(upper[robot.actuated_index]).any()
+    # 3 pairs x 2 conditions x (accel, rollout), and the limit rollout where an actuated joint has a limit.
+    assert len(rows) == 12 + 6 * limited
+    assert len([r for r in rows if r.check == "limit"]) == 6 * limited
     assert not _failures(rows), format_table(robot, rows)
     exact = [r for r in rows if set(r.pair) == {"mujoco", "pinocchio"} and r.check == "accel"]
     assert all(r.error <= 1e-6 for r in exact)  # "accelerations agree to 1e-6"
@@ -97,10 +101,11 @@ def test_parity_cli_writes_json_and_exits_zero(tmp_path):
         text=True,
     )
     assert result.returncode == 0, result.stderr
-    assert "parity passed: 12 checks" in result.stdout
+    assert "parity passed: 18 checks" in result.stdout  # the slider has limits: 6 limit rows
     data = json.loads(out.read_text())
-    assert data["robot"] == "cartpole" and len(data["rows"]) == 12
-    assert max(r["error"] for r in data["rows"]) < 1e-2
+    assert data["robot"] == "cartpole" and len(data["rows"]) == 18
+    assert max(r["error"] for r in data["rows"] if r["check"] != "limit") < 1e-2
+    assert all(r["passed"] and r["error"] <= r["tolerance"] for r in data["rows"])
 
 
 def test_cli_help_and_robots_listing():

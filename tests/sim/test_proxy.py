@@ -48,18 +48,24 @@ def _gravity_torque(robot, profile, pose):
     return -(inertia @ acc[0])
 
 
-def test_payload_increases_gravity_torque_by_m_g_r():
-    """A payload of mass m at horizontal distance r from the shoulder adds m g r to its gravity torque."""
+@pytest.mark.parametrize(
+    ("offset", "r_shoulder", "r_elbow"),
+    [(None, 2.0, 1.0), ((0.0, 0.0, 0.0), 1.5, 0.5), ((0.0, 0.0, -0.25), 1.25, 0.25)],
+)
+def test_payload_increases_gravity_torque_by_m_g_r(offset, r_shoulder, r_elbow):
+    """A payload of mass m at horizontal distance r from a joint adds m g r to its gravity torque.
+    By default it sits at twice the forearm's COM distance from the elbow (1 m, COM at 0.5 m): a
+    payload at the COM (the old default) adds no moment about the COM and barely acts."""
     robot = robots.load("acrobot")
     pose = np.array([np.pi / 2, 0.0])  # both links horizontal along +x
     base = _gravity_torque(robot, NOMINAL, pose)
-    payload = make_profile("p", payload_mass_fraction=0.5, payload_link="forearm")
+    terms = {} if offset is None else {"payload_offset_m": list(offset)}
+    payload = make_profile("p", payload_mass_fraction=0.5, payload_link="forearm", **terms)
     loaded = _gravity_torque(robot, payload, pose)
     m = 0.5 * 1.0  # half the forearm's 1 kg
-    r = 1.5  # the forearm's COM: 1 m + 0.5 m from the shoulder
     # Gravity pulls the horizontal arm down, a positive torque about +y; holding it takes -m g r.
-    assert loaded[0] - base[0] == pytest.approx(-m * 9.81 * r, rel=1e-9)
-    assert loaded[1] - base[1] == pytest.approx(-m * 9.81 * 0.5, rel=1e-9)
+    assert loaded[0] - base[0] == pytest.approx(-m * 9.81 * r_shoulder, rel=1e-9)
+    assert loaded[1] - base[1] == pytest.approx(-m * 9.81 * r_elbow, rel=1e-9)
 
 
 @pytest.mark.parametrize("k", [0, 1, 2, 3])

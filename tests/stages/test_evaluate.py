@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -42,7 +43,7 @@ def test_outputs_cover_every_target_with_gaps_and_cis(evaluated):
         assert set(target["success_drop"]) == {"source", "target", "drop"}
     assert (table.groupby("domain").size()[list(summary["targets"])] == 6).all()
     assert set(table["termination"]) <= {"success", "failure", "time_out", "diverged"}
-    assert set(summary["robustness"]) == set(ROBUSTNESS_GRID)
+    assert set(summary["robustness"]) == set(ROBUSTNESS_GRID) - set(summary.get("robustness_omitted", {}))
     for parameter, curve in summary["robustness"].items():
         assert (
             len(curve["mean_scores"]) == len(ROBUSTNESS_GRID[parameter])
@@ -55,14 +56,25 @@ def test_outputs_cover_every_target_with_gaps_and_cis(evaluated):
 
 
 def test_episodes_are_paired_and_the_nominal_proxy_matches_the_source(evaluated):
+    """The nominal proxy reproduces MuJoCo episode by episode: to 1e-6 while no joint reaches a
+    position limit, to 1e-3 where one does (MuJoCo's soft limit yields ~0.5 mm, the proxy's rigid
+    one does not)."""
+    import robots
+
     out, summary = evaluated
     table = pd.read_parquet(out / "episodes.parquet")
-    source = table[table["domain"] == "mujoco"].sort_values("episode")
-    proxy = table[table["domain"] == "proxy-nominal"].sort_values("episode")
-    pd.testing.assert_series_equal(
-        source["normalised_score"].reset_index(drop=True), proxy["normalised_score"].reset_index(drop=True), atol=1e-6
-    )
-    assert abs(summary["targets"]["proxy-nominal"]["gap"]["value"]) < 1e-6
+    source = table[table["domain"] == "mujoco"].sort_values("episode")["normalised_score"].to_numpy()
+    proxy = table[table["domain"] == "proxy-nominal"].sort_values("episode")["normalised_score"].to_numpy()
+    np.testing.assert_allclose(proxy, source, atol=1e-3)
+    robot = robots.load(summary["robot"])
+    lower, upper = robot.position_limits()
+    trajectories = pd.read_parquet(out / "trajectories.parquet")
+    recorded = trajectories[trajectories["domain"] == "mujoco"]
+    for episode, rows in recorded.groupby("episode"):
+        q = rows[[f"q/{j}" for j in robot.joint_names]].to_numpy()
+        if np.all((q > lower + 0.01) & (q < upper - 0.01)):
+            assert abs(proxy[episode] - source[episode]) < 1e-6, episode
+    assert abs(summary["targets"]["proxy-nominal"]["gap"]["value"]) < 1e-3
 
 
 def test_evaluation_is_deterministic_for_a_seed_and_worker_count_free(policy_dir, tmp_path):
@@ -172,3 +184,47 @@ def test_trajectories_parity_and_urdf_travel_with_the_numbers(evaluated):
     parity = json.loads((out / "parity.json").read_text())
     assert parity["robot"] == "cartpole" and parity["passed"] and summary["parity_passed"]
     assert "<robot" in (out / "robot.urdf").read_text()
+
+
+def _failing_parity(robot, *args, **kwargs):
+    from pipeline.sim.parity import ParityRow
+
+    return [ParityRow("nominal", "accel", ("mujoco", "pinocchio"), error=0.3, tolerance=1e-6)]
+
+
+def test_a_failed_parity_refuses_the_evaluation(policy_dir, tmp_path, monkeypatch, capsys):
+    """Before: evaluate wrote parity.json but reported gaps when parity failed. Now it refuses in
+    one line (exit 2) and writes nothing, unless --allow-parity-failure."""
+    from pipeline.cli import main
+
+    monkeypatch.setattr(evaluate_stage, "run_parity", _failing_parity)
+    code = main(["evaluate", "--policy", str(policy_dir), "--out", str(tmp_path / "out"), "--episodes", "2"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "parity fails" in err[0] and "mujoco-pinocchio" in err[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_allowed_parity_failure_is_recorded(policy_dir, tmp_path, monkeypatch):
+    monkeypatch.setattr(evaluate_stage, "run_parity", _failing_parity)
+    summary = evaluate(
+        policy_dir,
+        tmp_path / "out",
+        targets=["pybullet"],
+        episodes=2,
+        sweeps=False,
+        progress=False,
+        workers=1,
+        allow_parity_failure=True,
+    )
+    assert summary["parity_override"] is True and summary["parity_passed"] is False
+    written = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert written["parity_override"] is True
+
+
+def test_sweeps_that_cannot_act_are_left_out_and_said_so(evaluated):
+    """Before: pd_gain_error drew a flat "robust" line for the torque-driven cart-pole. Now such a
+    sweep is not run, and the summary says why."""
+    _, summary = evaluated
+    assert "pd_gain_error" not in summary["robustness"]
+    assert "torque-driven" in summary["robustness_omitted"]["pd_gain_error"]
+    assert set(summary["robustness"]) == set(ROBUSTNESS_GRID) - set(summary["robustness_omitted"])

@@ -62,7 +62,8 @@ def test_summary_has_per_level_gaps_and_correlations(process_run):
             gap = targets[target]["gap"]
             assert gap["ci_low"] <= gap["value"] <= gap["ci_high"] and targets[target]["seeds"] == 2
     for target in ("pybullet", "proxy-mild"):
-        assert summary["correlation"][target]["policies"] == 4 and "mmrv" in summary["correlation"][target]
+        correlation = summary["correlation"][target]
+        assert correlation["policies"] == 4 and {"mmrv", "mmrv_ci", "spearman_ci", "pearson_ci"} <= set(correlation)
     assert json.loads((out / "summary.json").read_text())["levels"] == summary["levels"]
 
 
@@ -113,12 +114,68 @@ def test_srcc_pearson_and_mmrv_by_hand():
     assert metrics.spearman([1, 2, 2, 3], [1, 2, 2, 3]) == pytest.approx(1.0)  # ties: average ranks
 
 
-def test_hierarchical_gap_by_hand():
+def _crossed_table(rng, seeds=(1, 2, 3), episodes=20, levels=("none", "low")) -> pd.DataFrame:
+    """A sweep's episodes table: every cell evaluated on the same episodes (a start effect shared by
+    every seed), a per-seed gap, per-episode noise."""
+    start = rng.uniform(0.3, 0.9, episodes)
+    frames = []
+    for level in levels:
+        for seed in seeds:
+            source = np.clip(start + rng.normal(0, 0.02, episodes), 0, 1)
+            target = source - (0.1 + 0.05 * seed) - rng.normal(0, 0.05, episodes)
+            for domain, scores in (("mujoco", source), ("proxy-mild", target)):
+                frames.append(
+                    pd.DataFrame(
+                        {
+                            "domain": domain,
+                            "episode": np.arange(episodes),
+                            "normalised_score": scores,
+                            "success": scores > 0.5,
+                            "parameter": "",
+                            "cell": f"{level}-seed{seed}",
+                            "level": level,
+                            "seed": seed,
+                        }
+                    )
+                )
+    return pd.concat(frames, ignore_index=True)
+
+
+def test_level_gaps_treat_seeds_and_episodes_as_crossed():
+    """A level's gap CI is the crossed interval over the (seed, episode) table: HEAD resampled
+    seeds, then episodes within each seed (metrics.hierarchical_gap), whose "interval" over 3 seeds
+    hugged the range of their means. The episodes used are those every seed has in both domains."""
     rng = np.random.default_rng(0)
-    pairs = [(np.array([1.0, 1.0]), np.array([0.5, 0.5])), (np.array([1.0, 1.0]), np.array([0.7, 0.7]))]
-    gap = metrics.hierarchical_gap(pairs, rng)
-    assert gap.value == pytest.approx(0.4)  # mean of 0.5 and 0.3
-    assert gap.low == pytest.approx(0.3) and gap.high == pytest.approx(0.5)  # only the seed varies
+    table = _crossed_table(rng)
+    table = table.drop(table[(table["cell"] == "low-seed2") & (table["domain"] == "proxy-mild")].index[:2])
+    cells = [Cell(level, seed) for level in ("none", "low") for seed in (1, 2, 3)]
+    out = sweep_stage.analyse(table, cells)
+    for level, episodes in (("none", 20), ("low", 18)):
+        rows = table[table["level"] == level]
+        wide = {
+            d: g.pivot(index="seed", columns="episode", values="normalised_score") for d, g in rows.groupby("domain")
+        }
+        kept = wide["proxy-mild"].dropna(axis=1).columns
+        expected = metrics.crossed_gap(wide["mujoco"][kept].to_numpy(), wide["proxy-mild"][kept].to_numpy())
+        gap = out["levels"][level]["proxy-mild"]
+        assert gap["gap"] == pytest.approx(expected.as_dict()) and gap["seeds"] == 3 and gap["episodes"] == episodes
+        seed_gaps = (wide["mujoco"][kept] - wide["proxy-mild"][kept]).mean(axis=1)
+        # 3 seeds whose gaps differ by 0.05 steps: the interval reaches well beyond their range
+        assert gap["gap"]["ci_low"] < seed_gaps.min() - 0.02 and gap["gap"]["ci_high"] > seed_gaps.max() + 0.02
+
+
+def test_correlations_carry_bootstrap_intervals_over_policies():
+    """SRCC, Pearson and MMRV each with a bootstrap CI over the sweep's policies (HEAD: bare values)."""
+    rng = np.random.default_rng(1)
+    table = _crossed_table(rng, seeds=(1, 2, 3, 4), levels=("none", "low", "medium"))
+    cells = [Cell(level, seed) for level in ("none", "low", "medium") for seed in (1, 2, 3, 4)]
+    c = sweep_stage.analyse(table, cells)["correlation"]["proxy-mild"]
+    assert c["policies"] == 12
+    for name in ("pearson", "spearman", "mmrv"):
+        ci = c[f"{name}_ci"]
+        assert ci["value"] == c[name] and ci["ci_low"] <= ci["value"] <= ci["ci_high"] and ci["ci_high"] > ci["ci_low"]
+    source, target = list(c["source_scores"].values()), list(c["target_scores"].values())
+    assert c["mmrv"] == pytest.approx(metrics.mmrv(source, target))
 
 
 def test_bad_sweep_config_is_refused(tmp_path):

@@ -303,3 +303,65 @@ def test_env_threads_reach_the_mujoco_batch(threads, tmp_path):
     config = dataclasses.replace(config, env=dataclasses.replace(config.env, threads=threads))
     session = _set_up(config, tmp_path / "out", iterations=1, device="cpu", resume=False)
     assert session.venv.env.sim.batch.nthread == threads
+
+
+def test_pd_targets_are_clipped_to_the_joint_limits_by_the_contract():
+    """The contract clips PD targets to the actuated joints' position limits, the one place that
+    every engine's evaluator (and training) shares, and records them in policy.json; a torque
+    robot's commands are untouched. Catches targets past the limits (HEAD: the Panda's joint 4 at
+    default - 1 rad = -3.356 rad against its -3.0718 limit, which only MuJoCo's soft limit absorbed)."""
+    panda = robots.load("panda")
+    contract = make_task("panda_reach", panda).contract()
+    lower, upper = panda.position_limits()
+    q0 = np.array(panda.default_pose)
+    low, high = contract.command(-np.ones((1, 7)))[0], contract.command(np.ones((1, 7)))[0]
+    np.testing.assert_array_equal(low, np.maximum(q0 - 1.0, lower))
+    np.testing.assert_array_equal(high, np.minimum(q0 + 1.0, upper))
+    assert low[3] == lower[3] == -3.0718  # joint 4, where reach episodes went to -3.36
+    assert contract.target_limits == tuple(zip(lower, upper, strict=True))
+    assert PolicyContract.from_json(contract.to_json()) == contract
+    cartpole = make_task("cartpole_swingup", robots.load("cartpole")).contract()
+    assert cartpole.target_limits == ()
+    np.testing.assert_array_equal(cartpole.command(np.array([[1.0], [-0.5]])), [[30.0], [-15.0]])
+
+
+def test_unlimited_target_sides_are_null_in_policy_json():
+    """An unlimited side (a continuous joint of a user's PD robot) is null in policy.json, which
+    stays strict JSON (no Infinity), and reads back as infinite. Catches a contract without
+    target_limits (HEAD) and one that writes Infinity, which other JSON readers refuse."""
+    contract = make_task("panda_reach", robots.load("panda")).contract()
+    limits = ((-np.inf, 1.0), (0.5, np.inf), *contract.target_limits[2:])
+    contract = dataclasses.replace(contract, target_limits=limits)
+    text = contract.to_json()
+
+    def refuse(name):
+        raise AssertionError(f"policy.json holds {name}")
+
+    data = json.loads(text, parse_constant=refuse)
+    assert data["target_limits"][:2] == [[None, 1.0], [0.5, None]]
+    assert PolicyContract.from_json(text) == contract
+
+
+def test_an_older_contract_version_is_one_line_and_exit_2(trained, tmp_path):
+    """A policy.json of contract version 1 (before target_limits) is refused as one line naming its
+    version, exit code 2, nothing written. Catches a reader that takes it (HEAD: version 1 was
+    current) or one that fails on the missing field with a traceback."""
+    out, _ = trained
+    old = tmp_path / "old"
+    old.mkdir()
+    for name in ("policy.pt", "policy.json"):
+        (old / name).write_bytes((out / name).read_bytes())
+    data = json.loads((old / "policy.json").read_text())
+    data["version"] = 1
+    data.pop("target_limits", None)
+    (old / "policy.json").write_text(json.dumps(data))
+    with pytest.raises(ContractError, match="version 1"):
+        PolicyContract.load(old / "policy.json")
+    result = subprocess.run(
+        [sys.executable, "-m", "pipeline", "evaluate", "--policy", str(old), "--out", str(tmp_path / "eval")],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 2 and "version 1" in result.stderr and "retrain" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+    assert not (tmp_path / "eval").exists()
