@@ -108,6 +108,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ci(estimate: dict | None, spec: str) -> str:
+    """' [low, high]' of an estimate's interval, or '' when there is none."""
+    if not estimate:
+        return ""
+    return f" [{estimate['ci_low']:{spec}}, {estimate['ci_high']:{spec}}]"
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from pipeline.config import load_config
     from pipeline.stages.sweep import sweep
@@ -124,7 +131,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"level {level}: {gaps}")
     for target, c in summary["correlation"].items():
         print(
-            f"{target:<18} SRCC {c['spearman']:+.2f}  Pearson {c['pearson']:+.2f}  MMRV {c['mmrv']:.3f}  ({c['policies']} policies)"
+            f"{target:<18} SRCC {c['spearman']:+.2f}{_ci(c.get('spearman_ci'), '+.2f')}  "
+            f"Pearson {c['pearson']:+.2f}{_ci(c.get('pearson_ci'), '+.2f')}  "
+            f"MMRV {c['mmrv']:.3f}{_ci(c.get('mmrv_ci'), '.3f')}  ({c['policies']} policies)"
         )
     if failed:
         print(f"{len(failed)} cell(s) failed: {', '.join(failed)} (see their cell.json)", file=sys.stderr)
