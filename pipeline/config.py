@@ -155,7 +155,7 @@ def from_dict(cls, data: dict, prefix: str = ""):
             continue
         annotation = hints[name]
         if annotation is DomainRandomization:
-            kwargs[name] = _randomization(data[name], key)
+            kwargs[name] = resolve_randomization(data[name], key)
         elif dataclasses.is_dataclass(annotation):
             kwargs[name] = from_dict(annotation, data[name], f"{key}.")
         elif isinstance(annotation, types.UnionType):
@@ -168,7 +168,7 @@ def from_dict(cls, data: dict, prefix: str = ""):
 RANDOMIZATION_KEYS = ("preset", "ranges")
 
 
-def _randomization(table: object, key: str) -> DomainRandomization:
+def resolve_randomization(table: object, key: str = "randomization") -> DomainRandomization:
     """The ``[randomization]`` table (preset + range overrides), resolved; ParamError names a bad range."""
     if not isinstance(table, dict):
         raise ConfigError(f"{key}: expected a table")

@@ -44,6 +44,8 @@ from pipeline.artifacts import (
     write_evaluation,
     write_manifest,
 )
+from pipeline.config import resolve_randomization
+from pipeline.env import NO_LOOP_TERMS
 from pipeline.parallel import run_jobs
 from pipeline.policy_io import ContractError, Policy, PolicyContract, load_torchscript
 from pipeline.rollout import run_episodes, zero_action_policy
@@ -80,7 +82,7 @@ class Domain:
 
     @property
     def loop(self) -> LoopTerms:
-        return self.profile.loop if self.profile else LoopTerms()
+        return self.profile.loop if self.profile else NO_LOOP_TERMS
 
 
 @dataclass(frozen=True)
@@ -153,10 +155,10 @@ def training_randomization(policy_dir: Path) -> DomainRandomization:
     config = read_train_config(policy_dir, required=False)
     if config is None:
         raise StageError(f"{Path(policy_dir) / TRAIN_CONFIG}: missing; the mujoco-dr target needs the training config")
-    table = config.randomization
-    if "preset" in table:  # written before the config held resolved ranges
-        return resolve(table["preset"], table.get("ranges"))
-    return DomainRandomization.from_dict(table, where=f"{Path(policy_dir) / TRAIN_CONFIG}: randomization")
+    table, where = config.randomization, f"{Path(policy_dir) / TRAIN_CONFIG}: randomization"
+    if "preset" in table:  # written before the config held resolved ranges: the TOML table's form
+        return resolve_randomization(table, where)
+    return DomainRandomization.from_dict(table, where=where)
 
 
 def load_profiles(path: Path | None) -> dict[str, RealityProfile]:

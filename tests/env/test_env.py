@@ -78,7 +78,7 @@ def test_jitter_varies_the_control_period_per_environment():
     """Before: one jitter draw per control step for the whole batch. Now each environment's control
     step lasts decimation + k physics steps, k uniform in [-j, j], drawn per environment."""
     env = _cartpole_env(n=64, loop=LoopTerms(jitter_substeps=2), backend="proxy")
-    counts = np.array([env._substeps() for _ in range(1)])[0]
+    counts = env._substeps()
     decimation = env.robot.decimation
     assert set(np.unique(counts)) == set(range(decimation - 2, decimation + 3))
     env.step(np.zeros((env.n, 1)))
@@ -89,11 +89,10 @@ def test_jittered_control_steps_last_as_long_as_drawn():
     """An environment whose control step lasts more physics steps moves further under a constant push."""
     env = _cartpole_env(n=64, loop=LoopTerms(jitter_substeps=2), backend="proxy")
     counts = env._substeps()
-    start = env.state.joint_pos[:, 0].copy()
     velocity = env.state.joint_vel[:, 0].copy()
     env.step(np.full((env.n, 1), 1.0))
     moved = env.state.joint_vel[:, 0] - velocity
-    assert np.corrcoef(counts, moved)[0, 1] > 0.9, (counts, moved, start)
+    assert np.corrcoef(counts, moved)[0, 1] > 0.9, (counts, moved)
 
 
 def test_a_termination_changes_no_other_environment_s_draws():

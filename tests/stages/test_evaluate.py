@@ -228,3 +228,23 @@ def test_sweeps_that_cannot_act_are_left_out_and_said_so(evaluated):
     assert "pd_gain_error" not in summary["robustness"]
     assert "torque-driven" in summary["robustness_omitted"]["pd_gain_error"]
     assert set(summary["robustness"]) == set(ROBUSTNESS_GRID) - set(summary["robustness_omitted"])
+
+
+def test_the_training_randomization_reads_both_config_forms(policy_dir, tmp_path):
+    """config.json holds the resolved ranges now; a policy trained before holds preset + ranges."""
+    from randomization import resolve
+
+    resolved = evaluate_stage.training_randomization(policy_dir)
+    assert resolved == json_config_randomization(policy_dir)
+    old = tmp_path / "old"
+    shutil.copytree(policy_dir, old)
+    config = json.loads((old / "config.json").read_text())
+    config["randomization"] = {"preset": "low", "ranges": {"link_mass_scale": [0.5, 1.5]}}
+    (old / "config.json").write_text(json.dumps(config))
+    assert evaluate_stage.training_randomization(old) == resolve("low", {"link_mass_scale": [0.5, 1.5]})
+
+
+def json_config_randomization(policy_dir):
+    from randomization import DomainRandomization
+
+    return DomainRandomization.from_dict(json.loads((policy_dir / "config.json").read_text())["randomization"])
