@@ -9,10 +9,13 @@ PY := $(VENV)/bin/python
 # torch first, from the CPU wheel: rsl-rl-lib on its own would pull a multi-GB CUDA build.
 TORCH_SPEC ?= torch==2.13.0
 STAMP := $(VENV)/.installed
+# Fixed-base robots prove their interface with parity; legged (floating-base) ones with the contact
+# conformance suite.
 ROBOTS := cartpole acrobot panda
+LEGGED_ROBOTS := go1
 RUNS := runs
 
-.PHONY: help venv test lint format parity train sweep evaluate report pipeline view regress baseline clean bench-train bench-eval
+.PHONY: help venv test lint format parity conformance train sweep evaluate report pipeline view regress baseline clean bench-train bench-eval bench-contact bench-memory
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -43,7 +46,13 @@ $(RUNS)/parity/%.json: $(STAMP) robots/%/robot.toml $(wildcard robots/*/*.urdf)
 	@mkdir -p $(dir $@)
 	$(PY) -m pipeline parity --robot $* --json $@
 
-parity: $(foreach r,$(ROBOTS),$(RUNS)/parity/$(r).json) ## backend parity for every shipped robot (runs/parity/*.json)
+parity: $(foreach r,$(ROBOTS),$(RUNS)/parity/$(r).json) ## backend parity for every shipped fixed-base robot (runs/parity/*.json)
+
+$(RUNS)/conformance/%.json: $(STAMP) robots/%/robot.toml $(wildcard robots/*/*.urdf pipeline/sim/*.py)
+	@mkdir -p $(dir $@)
+	$(PY) -m pipeline conformance --robot $* --json $@
+
+conformance: $(foreach r,$(LEGGED_ROBOTS),$(RUNS)/conformance/$(r).json) ## contact conformance for every shipped legged robot (runs/conformance/*.json)
 
 # Stages over files, for EXP=<experiment> (pipeline/configs/$(EXP).toml): train -> sweep -> evaluate
 # -> report. Each stage writes its folder atomically and the file it writes last is the make target,
@@ -95,6 +104,8 @@ view: $(RUN)/report/index.html ## open EXP's recording in the Rerun viewer (the 
 # source success, below its train.success_threshold, so `pipeline baseline` refuses it and a
 # baseline with a floor of 0 could never fail. Tracked by the acrobot-learning issue; add it back
 # here once its training reaches the threshold.
+# go1 is not gated: it has no task yet (quadruped locomotion is the next issue); its contact
+# conformance (make conformance) is its interface check until then.
 REGRESS_ROBOTS := cartpole panda
 REGRESS := $(RUNS)/regress
 REGRESS_EVAL_ARGS := --episodes 50 --no-sweeps --seed 0
@@ -121,6 +132,12 @@ bench-eval: $(RUNS)/cartpole/policy/summary.json ## benchmark: 100 paired cartpo
 
 clean: ## remove run artifacts (keeps .venv)
 	rm -rf $(RUNS)
+
+bench-memory: $(STAMP) ## benchmark: training and evaluation time of history and recurrent policies vs the MLP
+	$(PY) -m pipeline.bench memory
+
+bench-contact: $(STAMP) ## benchmark: Go1 contact stepping per engine vs raw mujoco.batch, 100 paired 10 s episodes per target
+	$(PY) -m pipeline.bench_contact
 
 bench-train: $(STAMP) ## benchmark: raw mujoco.batch vs env stepping, time to success per task
 	$(PY) -m pipeline.bench train --json $(RUNS)/bench/train.json

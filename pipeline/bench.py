@@ -1,9 +1,15 @@
-"""Benchmarks (not timed tests): ``python -m pipeline.bench train`` (``make bench-train``).
+"""Benchmarks (not timed tests): ``python -m pipeline.bench train`` (``make bench-train``),
+``python -m pipeline.bench eval`` and ``python -m pipeline.bench memory``.
 
 Per task, in one run: the raw ``mujoco.batch`` stepping rate of the same model and batch size;
 environment stepping without learning (physics + observations + rewards + randomisation) as a
 ratio of it; and training from scratch with the default config, reporting the training wall time
 to the success threshold (evaluation time excluded) and end-to-end steps/s.
+
+``memory``: per policy memory (none, history-K, gru, lstm), the training time per PPO iteration and
+the evaluation wall time of the same episodes (same seed, same starts, every environment driven
+for a full episode's control steps, memory reset at each episode boundary) in MuJoCo, PyBullet and
+the nominal proxy, as a ratio of the memoryless policy's (issue 18: within 2x).
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from pathlib import Path
 import mujoco
 import mujoco.batch
 import numpy as np
+import pandas as pd
 
 import robots
 from pipeline.config import load_config
@@ -162,7 +169,8 @@ def bench_eval(policy: Path, episodes: int) -> int:
     print(
         f"{'robot':<10} {'bare aba+integrate':>20} {'proxy nominal':>15} {'ratio':>6} {'proxy severe':>14} {'ratio':>6}"
     )
-    for name in robots.available():
+    # Fixed-base robots: the bare loop has no contacts (legged robots: make bench-contact).
+    for name in (n for n in robots.available() if not robots.load(n).floating_base):
         robot = robots.load(name)
         bare = bare_pinocchio_rate(robot)
         nominal, severe = proxy_rate(robot, PROFILES["nominal"]), proxy_rate(robot, PROFILES["severe"])
@@ -170,6 +178,97 @@ def bench_eval(policy: Path, episodes: int) -> int:
             f"{name:<10} {bare:>18.0f}/s {nominal:>13.0f}/s {nominal / bare:>6.0%} {severe:>12.0f}/s {severe / bare:>6.0%}"
         )
     print("(target: proxy >= 30 % of the bare loop; steps are internal physics steps)")
+    return 0
+
+
+def _drive(policy, task, sim, steps: int, seed: int = 0) -> tuple[float, float]:
+    """(wall s, of which in the policy s) of ``steps`` control steps of every environment."""
+    from pipeline.policy_io import reset_memory
+    from randomization import resolve
+
+    env = TaskEnv(task, sim, resolve("none"), seed)
+    obs, _ = env.observe()
+    reset_memory(policy)
+    in_policy, start = 0.0, time.perf_counter()
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        action = policy(obs)
+        in_policy += time.perf_counter() - t0
+        result = env.step(action)
+        t0 = time.perf_counter()
+        reset_memory(policy, result.episodes["env"])
+        in_policy += time.perf_counter() - t0
+        obs = result.obs
+    return time.perf_counter() - start, in_policy
+
+
+def bench_memory(name: str, variants: list[str], iterations: int, episodes: int, repeats: int, out: Path | None) -> int:
+    """Training time per iteration and evaluation wall time per memory variant (see the docstring)."""
+    import dataclasses
+
+    import torch
+
+    from pipeline.config import with_memory
+    from pipeline.policy_io import PolicyContract, load_torchscript
+    from pipeline.stages.train import train
+    from randomization.profiles import PROFILES
+
+    base = load_config(CONFIGS / f"{name}.toml")
+    base = dataclasses.replace(base, train=dataclasses.replace(base.train, eval_interval=0, eval_episodes=8))
+    robot = robots.load(base.experiment.robot)
+    task = make_task(base.experiment.task, robot)
+    backends = {"mujoco": None, "pybullet": None, "proxy": PROFILES["nominal"]}
+    rows, root = [], Path(tempfile.mkdtemp())
+    threads = torch.get_num_threads()
+    try:
+        for spec in variants:
+            folder = root / spec
+            train(with_memory(base, spec), folder, iterations=iterations, progress=False)
+            log = pd.read_parquet(folder / "train_log.parquet")
+            rows.append(
+                {
+                    "memory": spec,
+                    "iteration_s_median": float(log["iteration_time_s"].iloc[1:].median()),
+                    "train_steps_per_s": float(log["steps_per_s"].iloc[1:].median()),
+                }
+            )
+        torch.set_num_threads(1)  # as the evaluator's workers run: one process per core
+        for spec, row in zip(variants, rows, strict=True):
+            contract = PolicyContract.load(root / spec / "policy.json")
+            for backend, profile in backends.items():
+                walls, policy_s = [], []
+                for _ in range(repeats):
+                    policy = load_torchscript(root / spec / "policy.pt", contract)
+                    sim = make_simulator(backend, robot, episodes, profile)
+                    try:
+                        wall, inside = _drive(policy, task, sim, task.episode_steps)
+                    finally:
+                        sim.close()
+                    walls.append(wall)
+                    policy_s.append(inside)
+                row[f"eval_{backend}_s"] = float(np.min(walls))
+                row[f"policy_{backend}_s"] = float(np.min(policy_s))
+    finally:
+        torch.set_num_threads(threads)
+        shutil.rmtree(root, ignore_errors=True)
+    ref = rows[0]
+    print(
+        f"{name}: {base.env.num_envs} envs x {base.ppo.num_steps_per_env} steps per iteration, {iterations} iterations; "
+        f"evaluation: {episodes} episodes x {task.episode_steps} control steps per backend, best of {repeats}"
+    )
+    head = "".join(f" {b + ' eval':>16} {'x':>5}" for b in backends)
+    print(f"{'memory':<11} {'s/iteration':>12} {'x':>5} {'steps/s':>9}{head}   (policy share of eval)")
+    for r in rows:
+        cells = "".join(f" {r[f'eval_{b}_s']:>14.2f} s {r[f'eval_{b}_s'] / ref[f'eval_{b}_s']:>5.2f}" for b in backends)
+        share = ", ".join(f"{r[f'policy_{b}_s'] / r[f'eval_{b}_s']:.0%}" for b in backends)
+        print(
+            f"{r['memory']:<11} {r['iteration_s_median']:>10.3f} s {r['iteration_s_median'] / ref['iteration_s_median']:>5.2f}"
+            f" {r['train_steps_per_s']:>9.0f}{cells}   ({share})"
+        )
+    print(f"(x: ratio to {ref['memory']}; issue 18 asks evaluation within 2x of the memoryless policy)")
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rows, indent=2))
     return 0
 
 
@@ -182,9 +281,20 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("eval", help="paired-evaluation wall time and proxy step rate")
     p.add_argument("--policy", type=Path, required=True, help="a cartpole policy folder (make train)")
     p.add_argument("--episodes", type=int, default=100)
+    p = sub.add_parser("memory", help="training s/iteration and evaluation wall time per policy memory")
+    p.add_argument("--experiment", default="cartpole", help="experiment (pipeline/configs/NAME.toml)")
+    p.add_argument(
+        "--variants", nargs="+", default=["none", "history-8", "gru", "lstm"], help="memories; first is the reference"
+    )
+    p.add_argument("--iterations", type=int, default=6, help="PPO iterations per variant (the first is not timed)")
+    p.add_argument("--episodes", type=int, default=100, help="evaluation episodes per backend")
+    p.add_argument("--repeats", type=int, default=3, help="evaluation repeats (the best is reported)")
+    p.add_argument("--json", type=Path, help="also write the rows as JSON")
     args = parser.parse_args(argv)
     if args.bench == "eval":
         return bench_eval(args.policy, args.episodes)
+    if args.bench == "memory":
+        return bench_memory(args.experiment, args.variants, args.iterations, args.episodes, args.repeats, args.json)
     return bench_train(args.experiments, args.json)
 
 

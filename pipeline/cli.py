@@ -64,10 +64,12 @@ def cmd_parity(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from pipeline.config import load_config
+    from pipeline.config import load_config, with_memory
     from pipeline.stages.train import train
 
     config = load_config(args.config)
+    if args.memory is not None:
+        config = with_memory(config, args.memory)
     if args.seed is not None:
         config = dataclasses.replace(config, experiment=dataclasses.replace(config.experiment, seed=args.seed))
     summary = train(config, args.out, iterations=args.iterations, device=args.device, resume=args.resume)
@@ -184,6 +186,60 @@ def _add_robots_parser(sub) -> None:
     p.set_defaults(func=cmd_robots)
 
 
+def cmd_conformance(args: argparse.Namespace) -> int:
+    import robots
+    from pipeline.sim.conformance import conformance_json, format_table, run_conformance
+    from robots.legged import legged_from_urdf
+
+    if args.urdf is not None:
+        feet = [f for f in args.feet.split(",") if f] if args.feet else None
+        robot = legged_from_urdf(args.urdf, feet, args.srdf, args.kp, args.kd)
+    else:
+        if args.feet or args.srdf:
+            raise robots.RobotError("--feet and --srdf go with --urdf (a registered robot names them in robot.toml)")
+        robot = robots.load(args.robot)
+    rows = run_conformance(robot, samples=args.samples, seed=args.seed)
+    print(format_table(robot, rows))
+    if args.json is not None:
+        atomic_write_text(args.json, json.dumps(conformance_json(robot, rows), indent=2))
+    failed = [r for r in rows if r.status == "FAIL"]
+    disagree = [r for r in rows if r.status == "disagree"]
+    if failed:
+        print(f"conformance FAILED: {len(failed)} of {len(rows)} checks", file=sys.stderr)
+        return 1
+    tail = f"; {len(disagree)} cross-engine disagreement(s) with a stated cause" if disagree else ""
+    print(f"conformance passed: {len(rows)} checks{tail}")
+    return 0
+
+
+def _add_conformance_parser(sub) -> None:
+    p = sub.add_parser(
+        "conformance",
+        help="floating base and ground contact in every engine: free fall, standing, drop, friction onset, joint limit",
+    )
+    _add_robot_args(p)
+    p.add_argument(
+        "--feet",
+        metavar="LINKS",
+        help="with --urdf: foot links, comma-separated (default: leaf links with a sphere collision)",
+    )
+    p.add_argument(
+        "--srdf", type=Path, metavar="PATH", help="with --urdf: take the stand pose from this SRDF's 'standing' state"
+    )
+    p.add_argument(
+        "--kp", type=float, default=30.0, help="with --urdf: PD stiffness of every joint, N·m/rad (default 30)"
+    )
+    p.add_argument(
+        "--kd", type=float, default=1.0, help="with --urdf: PD damping of every joint, N·m·s/rad (default 1)"
+    )
+    p.add_argument(
+        "--samples", type=int, default=16, help="random airborne states for the free-fall check (default 16)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed for those states and torques (default 0)")
+    p.add_argument("--json", type=Path, metavar="PATH", help="also write the table as JSON")
+    p.set_defaults(func=cmd_conformance)
+
+
 def _add_parity_parser(sub) -> None:
     p = sub.add_parser(
         "parity",
@@ -208,6 +264,11 @@ def _add_train_parser(sub) -> None:
         "--out", required=True, type=Path, metavar="DIR", help="output folder (must not exist unless --resume)"
     )
     p.add_argument("--seed", type=int, help="override experiment.seed")
+    p.add_argument(
+        "--memory",
+        metavar="SPEC",
+        help="override policy.memory: none, history-K (the last K observations stacked), gru or lstm",
+    )
     p.add_argument("--iterations", type=int, help="override train.iterations (with --resume: iterations to add)")
     p.add_argument("--device", choices=("cpu", "cuda"), help="override train.device")
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt and replace DIR when done")
@@ -313,6 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_robots_parser(sub)
     _add_parity_parser(sub)
+    _add_conformance_parser(sub)
     _add_train_parser(sub)
     _add_evaluate_parser(sub)
     _add_sweep_parser(sub)

@@ -48,6 +48,15 @@ class PolicyConfig:
     activation: str = "elu"
     init_std: float = 1.0
     """Initial action standard deviation (normalised action units)."""
+    memory: str = "none"
+    """What the actor (and the critic) remember between control steps: "none" (an MLP on the current
+    observation), "history-K" (an MLP on the last K observations stacked, K >= 2; each carries the
+    previous action), "gru" or "lstm" (rsl-rl's RNNModel: a recurrent layer before the MLP, state
+    reset at episode boundaries). ``train --memory`` overrides it; the policy contract records it."""
+    rnn_hidden_dim: int = 64
+    """gru/lstm: hidden units per recurrent layer."""
+    rnn_num_layers: int = 1
+    """gru/lstm: recurrent layers."""
 
 
 @dataclass(frozen=True)
@@ -192,6 +201,23 @@ def _validate_experiment(e: ExperimentConfig) -> None:
         raise ConfigError(f"experiment.robot: task {e.task!r} is written for robot {TASKS[e.task].robot_name!r}")
 
 
+def policy_memory(policy: PolicyConfig, key: str = "policy.memory"):
+    """The ``Memory`` that ``[policy]`` asks for; ConfigError names a bad value."""
+    from pipeline.policy_io import Memory
+
+    try:
+        return Memory.parse(policy.memory, policy.rnn_hidden_dim, policy.rnn_num_layers)
+    except ValueError as exc:
+        raise ConfigError(f"{key}: {exc}") from None
+
+
+def with_memory(config: Config, memory: str) -> Config:
+    """``config`` with ``policy.memory`` replaced (``train --memory``), validated."""
+    replaced = dataclasses.replace(config, policy=dataclasses.replace(config.policy, memory=memory))
+    policy_memory(replaced.policy, "--memory")
+    return replaced
+
+
 def _validate_numbers(config: Config) -> None:
     positive = {
         "env.num_envs": config.env.num_envs,
@@ -203,6 +229,8 @@ def _validate_numbers(config: Config) -> None:
         "ppo.learning_rate": config.ppo.learning_rate,
         "policy.init_std": config.policy.init_std,
         "train.save_interval": config.train.save_interval,
+        "policy.rnn_hidden_dim": config.policy.rnn_hidden_dim,
+        "policy.rnn_num_layers": config.policy.rnn_num_layers,
     }
     for key, value in positive.items():
         if value <= 0:
@@ -226,6 +254,7 @@ def _validate_numbers(config: Config) -> None:
     }.items():
         if not dims or not all(isinstance(d, int) and not isinstance(d, bool) and d > 0 for d in dims):
             raise ConfigError(f"{key}: expected a list of positive integers, got {dims!r}")
+    policy_memory(config.policy)
 
 
 def _validate_sweep(sweep: SweepConfig, base: DomainRandomization) -> None:

@@ -1,12 +1,14 @@
 """Evaluation episodes: a fixed number per condition, one per environment (fast-failing
-environments never contribute more episodes), paired across domains by seed."""
+environments never contribute more episodes), paired across domains by seed. A policy with memory
+starts afresh in every environment at the start and is reset in each environment whose episode
+ends (policy_io.reset_memory), in every backend alike."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from pipeline.env import NO_LOOP_TERMS, TaskEnv
-from pipeline.policy_io import Policy
+from pipeline.policy_io import Policy, reset_memory
 from pipeline.sim import Simulator
 from pipeline.tasks import Task
 from randomization import DomainRandomization
@@ -42,6 +44,7 @@ def run_episodes(
     finished = np.zeros(n, dtype=bool)
     positions, actions, rewards = [], [], []
     obs, _ = env.observe()
+    reset_memory(policy)  # a new batch: nothing from an earlier run (a cached policy) carries over
     start = env.state
     previous = np.zeros((n, env.contract.num_actions))
     for _ in range(task.episode_steps):
@@ -49,6 +52,7 @@ def run_episodes(
         if record:
             actions.append(action.copy())
         result = env.step(action)
+        reset_memory(policy, result.episodes["env"])  # these environments' next observation starts an episode
         live = ~finished
         saturated[live] += env.saturated[live].any(axis=1)
         smoothness[live] += np.abs(action - previous)[live].mean(axis=1)

@@ -8,7 +8,8 @@ Draw order (fixed, so one seed gives the same samples): ``sample_params`` draws 
 ParamBatch field, always, in ``PARAM_FIELDS`` order -- link_mass_scale (n, L),
 link_com_offset_m (n, L, 3), link_inertia_scale (n, L), joint_damping_delta (n, J),
 joint_friction_delta (n, J), joint_armature_delta (n, J), pd_gain_scale (n, A),
-torque_limit_scale (n, A) -- each as one ``rng.uniform`` call in C order. A neutral range still
+torque_limit_scale (n, A), foot_friction_scale (n, 1) for legged robots (nothing for the others) --
+each as one ``rng.uniform`` call in C order; then, for floating-base robots only, base_payload_kg (n,). A neutral range still
 draws, so narrowing or widening one range never shifts the samples of the others.
 ``sample_latency`` is one ``rng.integers`` call of shape (n,).
 """
@@ -91,6 +92,13 @@ class DomainRandomization:
     """Factor on kp and kd of each actuated joint; > 0."""
     torque_limit_scale: Range = _ONE
     """Factor on each actuated joint's torque limit; > 0."""
+    foot_friction_scale: Range = _ONE
+    """Factor on the nominal ground friction, one draw per environment for all its feet (one ground);
+    > 0. Robots without feet draw nothing."""
+    base_payload_kg: Range = _ZERO
+    """Mass added to a floating base (legged_gym's added_mass), kg, one draw per environment; applied
+    as the base link's mass scale (its inertia follows, as a payload spread like the trunk). Fixed-base
+    robots draw nothing."""
     action_latency_steps: Range = _ZERO
     """Delay of the applied action, in whole control steps, per episode; integers >= 0."""
     obs_noise_scale: Range = _ZERO
@@ -126,7 +134,14 @@ class DomainRandomization:
         batch = ParamBatch.nominal(robot, n)
         for name in PARAM_FIELDS:
             array = getattr(batch, name)
-            array[...] = getattr(self, name).sample(rng, array.shape)
+            # One ground per environment: one friction draw shared by its feet (none without feet).
+            shape = (n, min(array.shape[1], 1)) if name == "foot_friction_scale" else array.shape
+            array[...] = getattr(self, name).sample(rng, shape)
+        if robot.floating_base:
+            base = robot.link_names.index(robot.base_link)
+            base_mass = next(li.mass_kg for li in robot.urdf.inertials if li.name == robot.base_link)
+            payload = self.base_payload_kg.sample(rng, n)
+            batch.link_mass_scale[:, base] *= 1.0 + payload / base_mass
         batch.validate(robot)
         return batch
 
@@ -155,12 +170,13 @@ class DomainRandomization:
         return DomainRandomization(**out).validate()
 
 
-_SCALES = ("link_mass_scale", "link_inertia_scale", "pd_gain_scale", "torque_limit_scale")
+_SCALES = ("link_mass_scale", "link_inertia_scale", "pd_gain_scale", "torque_limit_scale", "foot_friction_scale")
 # The physical fields share ParamBatch's neutral values; latency, noise, bias and pushes are off at 0.
 _NEUTRAL = {f.name: NEUTRAL.get(f.name, 0.0) for f in fields(DomainRandomization)}
 _CONSTRAINTS: dict[str, dict] = {
     **{name: {"positive": True} for name in _SCALES},
     "link_com_offset_m": {},
+    "base_payload_kg": {},
     **{
         name: {"min_value": 0.0}
         for name in (
@@ -213,6 +229,8 @@ PRESETS: dict[str, DomainRandomization] = {
         joint_armature_delta=(0.0, 0.005),
         pd_gain_scale=(0.9, 1.1),
         torque_limit_scale=(0.95, 1.05),
+        foot_friction_scale=(0.9, 1.1),
+        base_payload_kg=(-0.5, 0.5),
         action_latency_steps=(0, 1),
         obs_noise_scale=(0.5, 1.0),
         obs_bias_scale=(0.0, 0.5),
@@ -228,6 +246,8 @@ PRESETS: dict[str, DomainRandomization] = {
         joint_armature_delta=(0.0, 0.01),
         pd_gain_scale=(0.8, 1.2),
         torque_limit_scale=(0.9, 1.1),
+        foot_friction_scale=(0.75, 1.25),
+        base_payload_kg=(-1.0, 1.0),
         action_latency_steps=(0, 2),
         obs_noise_scale=(0.5, 1.5),
         obs_bias_scale=(0.0, 1.0),
@@ -243,6 +263,8 @@ PRESETS: dict[str, DomainRandomization] = {
         joint_armature_delta=(0.0, 0.015),
         pd_gain_scale=(0.7, 1.3),
         torque_limit_scale=(0.85, 1.15),
+        foot_friction_scale=(0.5, 1.25),
+        base_payload_kg=(-1.0, 2.0),
         action_latency_steps=(0, 3),
         obs_noise_scale=(0.5, 2.0),
         obs_bias_scale=(0.0, 1.5),

@@ -19,6 +19,8 @@ model — perturbations never compound):
 - ``joint_armature_delta``: rotor inertia added to nominal (kg·m² or kg); nominal is 0.
 - ``pd_gain_scale``: kp and kd x scale, per actuated joint.
 - ``torque_limit_scale``: torque limit x scale, per actuated joint.
+- ``foot_friction_scale``: Coulomb coefficient between a foot and the ground = the robot's nominal
+  ``ground_friction`` x scale, per foot (legged robots; no columns for the others).
 """
 
 from __future__ import annotations
@@ -41,7 +43,8 @@ class ParamError(ValueError):
 LINK_FIELDS = ("link_mass_scale", "link_com_offset_m", "link_inertia_scale")
 JOINT_FIELDS = ("joint_damping_delta", "joint_friction_delta", "joint_armature_delta")
 ACTUATOR_FIELDS = ("pd_gain_scale", "torque_limit_scale")
-PARAM_FIELDS = LINK_FIELDS + JOINT_FIELDS + ACTUATOR_FIELDS
+FOOT_FIELDS = ("foot_friction_scale",)
+PARAM_FIELDS = LINK_FIELDS + JOINT_FIELDS + ACTUATOR_FIELDS + FOOT_FIELDS
 NEUTRAL: dict[str, float] = {name: 0.0 if name.endswith(("_delta", "_offset_m")) else 1.0 for name in PARAM_FIELDS}
 """The value of each field that leaves the robot nominal: 1 for scales, 0 for deltas and offsets."""
 
@@ -58,6 +61,7 @@ class PhysicsParams:
     joint_armature_delta: dict[str, float] = field(default_factory=dict)
     pd_gain_scale: dict[str, float] = field(default_factory=dict)
     torque_limit_scale: dict[str, float] = field(default_factory=dict)
+    foot_friction_scale: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {
@@ -111,6 +115,7 @@ class ParamBatch:
     joint_armature_delta: np.ndarray  # (N, J)
     pd_gain_scale: np.ndarray  # (N, A)
     torque_limit_scale: np.ndarray  # (N, A)
+    foot_friction_scale: np.ndarray  # (N, F)
 
     @property
     def num_envs(self) -> int:
@@ -133,6 +138,7 @@ class ParamBatch:
             "joint_armature_delta": (n, nj),
             "pd_gain_scale": (n, na),
             "torque_limit_scale": (n, na),
+            "foot_friction_scale": (n, len(robot.feet)),
         }
         return cls(**{k: np.full(s, NEUTRAL[k]) for k, s in shapes.items()})
 
@@ -151,15 +157,18 @@ class ParamBatch:
             **dict.fromkeys(LINK_FIELDS, robot.link_names),
             **dict.fromkeys(JOINT_FIELDS, robot.joint_names),
             **dict.fromkeys(ACTUATOR_FIELDS, robot.actuated),
+            **dict.fromkeys(FOOT_FIELDS, robot.foot_names),
         }
         for i, p in enumerate(params):
             for name in PARAM_FIELDS:
                 names = order[name]
                 for key, value in getattr(p, name).items():
                     if key not in names:
-                        what = (
-                            "link" if name in LINK_FIELDS else "actuated joint" if name in ACTUATOR_FIELDS else "joint"
-                        )
+                        what = {
+                            **dict.fromkeys(LINK_FIELDS, "link"),
+                            **dict.fromkeys(ACTUATOR_FIELDS, "actuated joint"),
+                            **dict.fromkeys(FOOT_FIELDS, "foot"),
+                        }.get(name, "joint")
                         raise ParamError(
                             f"{name}.{key}: robot '{robot.name}' has no such {what} (has: {', '.join(names)})"
                         )
@@ -185,6 +194,7 @@ class ParamBatch:
             "link_inertia_scale",
             "pd_gain_scale",
             "torque_limit_scale",
+            "foot_friction_scale",
         ):
             if np.any(getattr(self, name) <= 0):
                 raise ParamError(f"{name}: scales must be positive")
@@ -233,6 +243,10 @@ class ParamBatch:
 
     def torque_limit(self, robot: Robot) -> np.ndarray:
         return np.array(robot.torque_limit) * self.torque_limit_scale
+
+    def foot_friction(self, robot: Robot) -> np.ndarray:
+        """(N, F) Coulomb coefficient between each foot and the ground."""
+        return robot.ground_friction * self.foot_friction_scale
 
 
 def _link_inertials(robot: Robot):

@@ -7,7 +7,8 @@ each reaches the one place that applies it and a world is never built with half 
   saturation and PD gain error. Every backend can express them: they compose onto any
   ``ParamBatch`` (relative to nominal) through ``PhysicsTerms.compose``.
 - ``ProxyTerms`` -- what only the reality proxy models: an unmodelled payload, stiction, a
-  torque-speed limit, first-order motor lag and the proxy's own (finer) integration timestep.
+  torque-speed limit, first-order motor lag and the proxy's own (finer) integration timestep; and
+  for legged robots the ground: contact compliance, foot radius error, a slope, uneven ground.
   The proxy backend takes the whole profile and applies its physics and proxy terms itself.
 - ``LoopTerms`` -- properties of the control loop, not of physics: action latency, control-period
   jitter, sensor noise, bias and quantisation. One argument of the task environment.
@@ -72,11 +73,13 @@ class PhysicsTerms:
     """Actuator saturation: the torque limit x scale."""
     pd_gain_error: float = 0.0
     """PD gains x (1 + pd_gain_error)."""
+    ground_friction_error: float = 0.0
+    """Foot-ground Coulomb coefficient x (1 + ground_friction_error) (legged robots)."""
 
     def validate(self, key: str) -> None:
         _check_finite(self, key)
         _check_non_negative(self, key, ("com_offset_m", "coulomb_friction", "viscous_damping", "armature_error"))
-        for name in ("mass_error", "inertia_error", "pd_gain_error"):
+        for name in ("mass_error", "inertia_error", "pd_gain_error", "ground_friction_error"):
             if getattr(self, name) <= -1:
                 raise ParamError(f"{key}.{name}: must be > -1 (a scale of 1 + error), got {getattr(self, name)}")
         if self.torque_limit_scale <= 0:
@@ -97,6 +100,7 @@ class PhysicsTerms:
             joint_armature_delta=params.joint_armature_delta + self.armature_error,
             pd_gain_scale=params.pd_gain_scale * (1 + self.pd_gain_error),
             torque_limit_scale=params.torque_limit_scale * self.torque_limit_scale,
+            foot_friction_scale=params.foot_friction_scale * (1 + self.ground_friction_error),
         )
 
 
@@ -107,7 +111,7 @@ class ProxyTerms:
     payload_mass_fraction: float = 0.0
     """An unmodelled point mass on the payload link, as a fraction of that link's mass."""
     payload_link: str = ""
-    """Link carrying the payload ('' = the last massive link)."""
+    """Link carrying the payload ('' = a legged robot's base link, the trunk; else the last massive link)."""
     payload_offset_m: tuple[float, float, float] | None = None
     """Payload position in the payload link's frame, relative to the link's COM (m). None (the
     default): the COM's own offset from the link frame, so the payload sits at twice the COM's
@@ -122,6 +126,15 @@ class ProxyTerms:
     """First-order lag between commanded and applied torque (0 = none)."""
     timestep_divisor: int = 1
     """The proxy integrates at the robot's timestep / divisor."""
+    # Contact terms: they act on legged robots (robots with feet) only.
+    contact_compliance_m_per_n: float = 0.0
+    """Normal compliance of the proxy's rigid contacts: a foot sinks this much per newton it carries."""
+    foot_radius_error_m: float = 0.0
+    """Each foot sphere's radius + this (worn or different rubber feet)."""
+    ground_slope_rad: float = 0.0
+    """The ground tilted by this about the world y axis, downhill towards +x (``Simulator.set_ground_slope``)."""
+    ground_step_height_m: float = 0.0
+    """Uneven ground: square tiles (``GROUND_TILE_M``) whose heights are drawn uniform in +-this."""
 
     def payload_position_m(self, com_m: np.ndarray) -> np.ndarray:
         """Where the payload sits in the payload link's frame, given that link's COM there."""
@@ -130,7 +143,19 @@ class ProxyTerms:
 
     def validate(self, key: str) -> None:
         _check_finite(self, key)
-        _check_non_negative(self, key, ("payload_mass_fraction", "torque_speed_limit", "motor_time_constant_s"))
+        _check_non_negative(
+            self,
+            key,
+            (
+                "payload_mass_fraction",
+                "torque_speed_limit",
+                "motor_time_constant_s",
+                "contact_compliance_m_per_n",
+                "ground_step_height_m",
+            ),
+        )
+        if abs(self.ground_slope_rad) >= math.pi / 4:
+            raise ParamError(f"{key}.ground_slope_rad: must be within +-pi/4, got {self.ground_slope_rad}")
         if self.stiction_ratio < 1:
             raise ParamError(f"{key}.stiction_ratio: must be >= 1, got {self.stiction_ratio}")
         _check_integer(self, key, ("timestep_divisor",))
@@ -243,6 +268,10 @@ PROFILES: dict[str, RealityProfile] = {
             torque_limit_scale=0.95,
             pd_gain_error=-0.05,
             motor_time_constant_s=0.005,
+            ground_friction_error=-0.1,
+            contact_compliance_m_per_n=1e-5,
+            foot_radius_error_m=0.001,
+            ground_step_height_m=0.005,
             noise_scale=1.0,
             bias_scale=0.5,
             quantization=0.001,
@@ -262,6 +291,11 @@ PROFILES: dict[str, RealityProfile] = {
             torque_speed_limit=2.0,
             pd_gain_error=-0.1,
             motor_time_constant_s=0.01,
+            ground_friction_error=-0.25,
+            contact_compliance_m_per_n=3e-5,
+            foot_radius_error_m=0.002,
+            ground_slope_rad=0.03,
+            ground_step_height_m=0.01,
             latency_steps=1,
             jitter_substeps=1,
             noise_scale=1.5,
@@ -283,6 +317,11 @@ PROFILES: dict[str, RealityProfile] = {
             torque_speed_limit=1.0,
             pd_gain_error=-0.2,
             motor_time_constant_s=0.02,
+            ground_friction_error=-0.4,
+            contact_compliance_m_per_n=1e-4,
+            foot_radius_error_m=0.005,
+            ground_slope_rad=0.07,
+            ground_step_height_m=0.02,
             latency_steps=2,
             jitter_substeps=2,
             noise_scale=2.0,
@@ -292,6 +331,9 @@ PROFILES: dict[str, RealityProfile] = {
         ),
     )
 }
+
+GROUND_TILE_M = 0.25
+"""Side of the square tiles of uneven ground (``ground_step_height_m``): about a Go1's step length."""
 
 ROBUSTNESS_GRID: dict[str, tuple[float, ...]] = {
     "mass_error": (0.0, 0.1, 0.2, 0.35, 0.5),

@@ -14,13 +14,25 @@ from pathlib import Path
 import numpy as np
 
 from robots.tomlfile import read_toml
-from robots.urdf import RobotError, UrdfJoint, UrdfModel, load_urdf
+from robots.urdf import RobotError, UrdfJoint, UrdfModel, floating_at, load_urdf
 
 ACTUATOR_KINDS = ("torque", "pd")
 DEFAULT_TIMESTEP_S = 0.002
 DEFAULT_DECIMATION = 10
 DEFAULT_TORQUE_LIMIT = 100.0
 """Used for a user URDF joint whose <limit effort> is missing or zero (N·m or N)."""
+DEFAULT_GROUND_FRICTION = 1.0
+"""Coulomb coefficient between feet and ground when robot.toml gives none (legged_gym's nominal)."""
+
+
+@dataclass(frozen=True)
+class Foot:
+    """A contact point of a legged robot: a sphere collision on a leaf link."""
+
+    link: str
+    centre_m: tuple[float, float, float]
+    """Sphere centre in the link frame."""
+    radius_m: float
 
 
 @dataclass(frozen=True)
@@ -47,6 +59,25 @@ class Robot:
     timestep_s: float
     decimation: int
     """Physics steps per control step."""
+    floating_base: bool = False
+    """The root link (``base_link``) moves freely: a 6-dof base ahead of the joints (see
+    ``pipeline.sim.base.BaseState`` for its conventions)."""
+    feet: tuple[Foot, ...] = ()
+    """Contact points against the ground, in robot.toml order; only floating-base robots have them."""
+    ground_friction: float = DEFAULT_GROUND_FRICTION
+    """Nominal Coulomb coefficient between the feet and the ground."""
+
+    @property
+    def base_link(self) -> str:
+        return self.urdf.root_link
+
+    @property
+    def foot_names(self) -> tuple[str, ...]:
+        return tuple(f.link for f in self.feet)
+
+    @property
+    def mass_kg(self) -> float:
+        return float(sum(li.mass_kg for li in self.urdf.inertials))
 
     @property
     def n_joints(self) -> int:
@@ -79,7 +110,7 @@ class Robot:
             for j in children.get(link, []):
                 walk(j.child, moves or j.type != "fixed")
 
-        walk(self.urdf.root_link, False)
+        walk(self.urdf.root_link, self.floating_base)  # a floating base moves, and all on it
         return frozenset(moving)
 
     @property
@@ -115,6 +146,9 @@ _META_KEYS = {
     "decimation",
     "actuator",
     "default_pose",
+    "base",
+    "feet",
+    "ground",
 }
 _ACTUATOR_KEYS = {"kind", "joints", "kp", "kd", "torque_limit"}
 
@@ -122,6 +156,9 @@ _ACTUATOR_KEYS = {"kind", "joints", "kp", "kd", "torque_limit"}
 def build_robot(urdf: UrdfModel, meta: dict, where: str) -> Robot:
     """Combine a parsed URDF with a metadata table (already read from TOML), strictly."""
     actuator = _check_keys(meta, where)
+    floating, feet, friction = _legged(urdf, meta, where)
+    if floating:
+        urdf = floating_at(urdf, tuple(f.link for f in feet))
     joint_names = tuple(j.name for j in urdf.movable_joints)
     by_name = {j.name: j for j in urdf.movable_joints}
     actuated, kind = _actuated_joints(actuator, joint_names, where)
@@ -141,7 +178,48 @@ def build_robot(urdf: UrdfModel, meta: dict, where: str) -> Robot:
         default_pose=default_pose,
         timestep_s=float(timestep),
         decimation=decimation,
+        floating_base=floating,
+        feet=feet,
+        ground_friction=friction,
     )
+
+
+def _legged(urdf: UrdfModel, meta: dict, where: str) -> tuple[bool, tuple[Foot, ...], float]:
+    """(floating base, feet, ground friction) from [base], [feet] and [ground].
+
+    ``[base] floating = true`` (or a floating root joint in the URDF) makes the root free. Feet are
+    ``[feet] links``, or else every leaf link with a sphere collision; each must carry one.
+    """
+    for table, keys in (("base", {"floating"}), ("feet", {"links"}), ("ground", {"friction"})):
+        value = meta.get(table, {})
+        if not isinstance(value, dict) or set(value) - keys:
+            raise RobotError(f"{where}: [{table}] takes only {', '.join(sorted(keys))}")
+    floating = meta.get("base", {}).get("floating", urdf.floating_root)
+    if not isinstance(floating, bool):
+        raise RobotError(f"{where}: base.floating must be true or false, got {floating!r}")
+    friction = meta.get("ground", {}).get("friction", DEFAULT_GROUND_FRICTION)
+    if isinstance(friction, bool) or not isinstance(friction, (int, float)) or not 0 < friction < 10:
+        raise RobotError(f"{where}: ground.friction must be a number in (0, 10), got {friction!r}")
+    if not floating:
+        if "feet" in meta:
+            raise RobotError(f"{where}: [feet] needs a floating base ([base] floating = true)")
+        return False, (), float(friction)
+    parents = {j.parent for j in urdf.joints}
+    links = meta.get("feet", {}).get("links")
+    if links is None:
+        links = [name for name in urdf.collision_spheres if name not in parents]
+    elif not isinstance(links, list) or not all(isinstance(n, str) for n in links):
+        raise RobotError(f"{where}: feet.links must be a list of link names")
+    missing = [n for n in links if n not in urdf.collision_spheres]
+    if missing:
+        raise RobotError(f"{where}: foot link(s) {', '.join(missing)} carry no sphere collision")
+    if not links:
+        raise RobotError(
+            f"{where}: a floating-base robot needs feet, and no leaf link has a sphere collision; "
+            "name them with [feet] links (or --feet)"
+        )
+    feet = tuple(Foot(n, *urdf.collision_spheres[n]) for n in links)
+    return True, feet, float(friction)
 
 
 def _check_keys(meta: dict, where: str) -> dict:

@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,8 @@ import numpy as np
 from robots.geometry import MOVABLE_JOINT_TYPES, parse_numbers, rpy_to_matrix
 
 MASSLESS_KG = 1e-6
-"""Below this, a link with zero inertia is a massless frame (exporters write 0 or 1e-9)."""
+"""At or below this, a link whose inertia entries are no larger is a massless frame (exporters write
+0 or 1e-9; Unitree's dummy ``base`` link writes 1e-6 for the mass and every inertia entry)."""
 
 
 class RobotError(ValueError):
@@ -75,6 +77,11 @@ class UrdfModel:
     """Resolved mesh file per '<link>/<visual|collision>/<index>', for rendering."""
     notes: tuple[str, ...] = ()
     """What sanitising changed, in words."""
+    collision_spheres: dict[str, tuple[tuple[float, float, float], float]] = field(default_factory=dict)
+    """Per link with a sphere collision: (centre in the link frame in m, radius in m), its first one;
+    the candidates for feet."""
+    floating_root: bool = False
+    """The file declared a floating joint at its root (removed here, with its massless parent)."""
 
     @property
     def movable_joints(self) -> tuple[UrdfJoint, ...]:
@@ -113,9 +120,10 @@ def _parse_inertial(link: ET.Element, where: str) -> LinkInertial | None:
         raise RobotError(f"{where}: link '{name}' has <inertial> without <inertia>")
     keys = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
     comp = {k: _attr_float(ie, k, 0.0, f"{where}: link '{name}' inertia") for k in keys}
-    if 0.0 <= mass < MASSLESS_KG and not any(comp.values()):
-        # Mass 0 (or a token 1e-9) with zero inertia is how many real URDFs write a massless
-        # frame (a flange, a tool tip): the same as no <inertial> at all.
+    if 0.0 <= mass <= MASSLESS_KG and max(abs(v) for v in comp.values()) <= MASSLESS_KG:
+        # Mass 0 (or a token 1e-9 or 1e-6) with token inertia is how many real URDFs write a
+        # massless frame (a flange, a tool tip, a dummy root): the same as no <inertial> at all.
+        # Unitree's 1e-6 "inertia" is singular (all six entries equal), which MuJoCo refuses.
         return None
     if mass <= 0.0:
         raise RobotError(f"{where}: link '{name}' has non-positive mass {mass:g} kg")
@@ -169,6 +177,9 @@ def _check_inertia(inertia: np.ndarray, what: str) -> None:
 def _package_roots(urdf_dir: Path) -> list[Path]:
     roots = [Path(p) for p in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if p]
     roots += [urdf_dir, *urdf_dir.parents]
+    # The example-robot-data wheel (a dependency) installs its packages under cmeel.prefix/share,
+    # where the shipped Go1's package://example-robot-data/... visual meshes live.
+    roots += [Path(p) / "cmeel.prefix" / "share" for p in sys.path if p.endswith("site-packages")]
     return roots
 
 
@@ -209,9 +220,11 @@ def parse_urdf(text: str, path: Path | None = None) -> UrdfModel:
     urdf_dir = path.parent if path is not None else Path.cwd()
     notes: list[str] = []
     meshes: dict[str, str] = {}
+    floating_root = _drop_floating_root(root, where, notes)
     link_names, inertials = _parse_links(root, where, urdf_dir, notes, meshes)
     joints = _parse_joints(root, where, link_names, notes)
     root_link = _find_root(link_names, joints, where)
+    spheres = _collision_spheres(root, where)
     if not any(j.type in MOVABLE_JOINT_TYPES for j in joints):
         raise RobotError(f"{where}: no movable joints")
     _drop_engine_tags(root)
@@ -225,7 +238,58 @@ def parse_urdf(text: str, path: Path | None = None) -> UrdfModel:
         physics,
         meshes,
         tuple(notes),
+        spheres,
+        floating_root,
     )
+
+
+def _drop_floating_root(root: ET.Element, where: str, notes: list[str]) -> bool:
+    """Remove a ``floating`` joint whose parent is a massless root link (a ``world`` frame), with that
+    link: the child becomes the root, floating. A floating joint anywhere else is refused."""
+    links = {link.get("name"): link for link in root.findall("link")}
+    children = {je.find("child").get("link") for je in root.findall("joint") if je.find("child") is not None}
+    for je in root.findall("joint"):
+        if je.get("type") != "floating":
+            continue
+        parent = je.find("parent")
+        parent_name = parent.get("link") if parent is not None else None
+        siblings = [
+            j
+            for j in root.findall("joint")
+            if (j.find("parent") is not None and j.find("parent").get("link") == parent_name)
+        ]
+        parent_link = links.get(parent_name)
+        massless = parent_link is not None and parent_link.find("inertial") is None
+        if parent_name in children or not massless or len(siblings) != 1:
+            raise RobotError(
+                f"{where}: joint '{je.get('name')}' is floating below the root; only a floating root joint "
+                "(from a massless world link) is supported"
+            )
+        root.remove(je)
+        root.remove(parent_link)
+        notes.append(f"joint '{je.get('name')}': floating root joint from '{parent_name}' read as a floating base")
+        return True
+    return False
+
+
+def _collision_spheres(root: ET.Element, where: str) -> dict[str, tuple[tuple[float, float, float], float]]:
+    """Each link's first sphere collision: (centre in the link frame, radius), both in m."""
+    spheres = {}
+    for link in root.findall("link"):
+        for shape in link.findall("collision"):
+            sphere = shape.find("geometry/sphere")
+            if sphere is None:
+                continue
+            name = link.get("name")
+            radius = _attr_float(sphere, "radius", 0.0, f"{where}: link '{name}' collision sphere")
+            origin = shape.find("origin")
+            centre = _floats(
+                origin.get("xyz") if origin is not None else None, 3, 0.0, f"{where}: link '{name}' collision xyz"
+            )
+            if radius > 0:
+                spheres[name] = (centre, radius)
+            break
+    return spheres
 
 
 def _parse_links(
@@ -309,8 +373,10 @@ def _parse_joint(
     what = f"{where}: joint '{name}'"
     if name in seen:
         raise RobotError(f"{what} is defined twice")
-    if jtype in ("floating", "planar"):
-        raise RobotError(f"{what} is {jtype}; only fixed-base robots are supported so far")
+    if jtype == "planar":
+        raise RobotError(f"{what} is planar, which the backends cannot express alike")
+    if jtype == "floating":
+        raise RobotError(f"{what} is floating below the root; only a floating root joint is supported")
     if jtype not in (*MOVABLE_JOINT_TYPES, "fixed"):
         raise RobotError(f"{what} has unknown type {jtype!r}")
     if je.find("mimic") is not None:
@@ -430,3 +496,53 @@ def load_urdf(path: str | Path) -> UrdfModel:
     except (OSError, UnicodeDecodeError) as exc:
         raise RobotError(f"{path}: cannot read URDF ({exc})") from None
     return parse_urdf(text, path.resolve())
+
+
+def floating_at(model: UrdfModel, feet: tuple[str, ...]) -> UrdfModel:
+    """The physics description of a floating-base robot: rooted at its first massive link (the
+    massless frames above it, such as Unitree's dummy ``base``, removed), with the feet's sphere
+    collisions as its only collision geometry.
+
+    Why re-root: the free joint must sit on a body that carries mass (MuJoCo refuses a free joint
+    on a massless body, and a massless chain above it only shifts where the base frame is); the
+    base frame is then the first massive link's frame in every engine. Why feet only: a legged robot
+    is meant to touch the ground with its feet; contacts of the trunk, hips or thighs would be
+    engine-specific primitive-pair collisions (18 boxes and 16 cylinders on the Go1) that no
+    conformance check compares; termination on them is the task's business, by kinematics.
+    """
+    root = ET.fromstring(model.physics_urdf)
+    massive = {li.name for li in model.inertials}
+    base = model.root_link
+    while base not in massive:
+        below = [j for j in model.joints if j.parent == base]
+        if len(below) != 1 or below[0].type != "fixed":
+            raise RobotError(
+                f"{model.path or model.name}: the massless root '{base}' of a floating-base robot must carry one "
+                "fixed joint to the base link"
+            )
+        joint = next(je for je in root.findall("joint") if je.get("name") == below[0].name)
+        origin = joint.find("origin")
+        xyz = _floats(origin.get("xyz") if origin is not None else None, 3, 0.0, "origin")
+        rpy = _floats(origin.get("rpy") if origin is not None else None, 3, 0.0, "origin")
+        if any(xyz) or any(rpy):
+            raise RobotError(
+                f"{model.path or model.name}: joint '{below[0].name}' above the floating base has an offset origin; "
+                "the base frame must be the first massive link's frame"
+            )
+        root.remove(joint)
+        root.remove(next(li for li in root.findall("link") if li.get("name") == base))
+        base = below[0].child
+    for link in root.findall("link"):
+        for shape in link.findall("collision"):
+            if link.get("name") not in feet or shape.find("geometry/sphere") is None:
+                link.remove(shape)
+    text = ET.tostring(root, encoding="unicode")
+    parsed = parse_urdf(text, model.path)
+    return replace(
+        parsed,
+        name=model.name,
+        meshes=model.meshes,
+        notes=(*model.notes, f"floating base at link '{base}'; collisions: the feet's spheres only"),
+        collision_spheres={k: v for k, v in model.collision_spheres.items() if k in feet},
+        floating_root=True,
+    )

@@ -7,13 +7,45 @@ import dataclasses
 import textwrap
 from pathlib import Path
 
+import numpy as np
+
 import robots
 from pipeline.config import Config, load_config
+from pipeline.sim.base import BaseState, JointState
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIGS = REPO / "pipeline" / "configs"
 ROBOT_NAMES = robots.available()
 """Every registered robot: registry-wide tests iterate this, never a hand-written list."""
+FIXED_BASE_ROBOTS = tuple(n for n in ROBOT_NAMES if not robots.load(n).floating_base)
+"""The registered robots bolted to the world: parity's and the fixed-base tasks' domain."""
+LEGGED_ROBOTS = tuple(n for n in ROBOT_NAMES if robots.load(n).floating_base)
+"""The registered floating-base robots with feet: the contact conformance suite's domain."""
+
+AIRBORNE_HEIGHT_M = 1.0
+"""Where ``state_of`` puts a floating base: high enough that no foot reaches the ground within the
+short rollouts of the registry-wide backend tests (a fall of 0.2 s is 0.2 m)."""
+
+
+def state_of(robot: robots.Robot, joint_pos: np.ndarray, joint_vel: np.ndarray, rng=None) -> JointState:
+    """A JointState for any registered robot: a floating base gets an airborne base (upright at rest,
+    or, given ``rng``, slightly tilted and moving), so tests written for joints apply to every robot."""
+    joint_pos, joint_vel = np.atleast_2d(joint_pos), np.atleast_2d(joint_vel)
+    if not robot.floating_base:
+        return JointState(joint_pos, joint_vel)
+    n = joint_pos.shape[0]
+    base = BaseState.at_rest(np.tile([0.0, 0.0, AIRBORNE_HEIGHT_M], (n, 1)))
+    if rng is not None:
+        quat = np.column_stack([np.ones(n), rng.uniform(-0.1, 0.1, size=(n, 3))])
+        quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+        base = BaseState(
+            base.pos_w + rng.uniform(-0.1, 0.1, size=(n, 3)),
+            quat,
+            rng.uniform(-0.3, 0.3, size=(n, 3)),
+            rng.uniform(-0.5, 0.5, size=(n, 3)),
+        )
+    return JointState(joint_pos, joint_vel, base)
+
 
 ROD = '<inertial><origin xyz="0 0 {z}"/><mass value="{m}"/><inertia ixx="{i}" iyy="{i}" izz="0.0004" ixy="0" ixz="0" iyz="0"/></inertial>'
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import re
 import subprocess
 
+from tests.support import FIXED_BASE_ROBOTS, LEGGED_ROBOTS, ROBOT_NAMES
 from tests.support import REPO as ROOT
-from tests.support import ROBOT_NAMES
 
 
 def make(*args: str) -> str:
@@ -27,7 +27,7 @@ def test_pipeline_runs_train_sweep_evaluate_report_over_files(tmp_path):
     stages = [m.group(1) for c in commands if (m := re.search(r"-m pipeline (\w+)", c))]
     order = [s for s in stages if s != "parity"]
     assert order == ["train", "evaluate", "sweep", "report"], stages
-    assert stages.count("parity") == len(ROBOT_NAMES)  # parity for every robot, gated or not
+    assert stages.count("parity") == len(FIXED_BASE_ROBOTS)  # parity for every fixed-base robot, gated or not
     assert any(f"--out {tmp_path}/cartpole/report" in c for c in commands)
 
 
@@ -60,3 +60,17 @@ def test_baseline_rewrites_the_gated_robots_only(tmp_path):
     commands = make("--no-print-directory", "-n", "-B", "baseline", f"RUNS={tmp_path}").splitlines()
     assert "-m pipeline baseline" in commands[-1]
     assert sorted(re.findall(rf"{tmp_path}/regress/(\w+)/eval", commands[-1])) == sorted(_gated())
+
+
+def test_every_registered_robot_has_its_interface_check():
+    """Fixed-base robots in ROBOTS (parity), legged ones in LEGGED_ROBOTS (contact conformance): a
+    robot added to the registry and forgotten in the Makefile fails here."""
+    makefile = (ROOT / "Makefile").read_text()
+    listed = {
+        key: re.search(rf"^{key} := (.*)$", makefile, re.M).group(1).split() for key in ("ROBOTS", "LEGGED_ROBOTS")
+    }
+    assert sorted(listed["ROBOTS"]) == sorted(FIXED_BASE_ROBOTS)
+    assert sorted(listed["LEGGED_ROBOTS"]) == sorted(LEGGED_ROBOTS)
+    commands = make("--no-print-directory", "-n", "-B", "conformance", "RUNS=/tmp/x").splitlines()
+    for robot in LEGGED_ROBOTS:
+        assert any(f"-m pipeline conformance --robot {robot}" in c for c in commands), robot

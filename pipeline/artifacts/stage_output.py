@@ -12,7 +12,7 @@ import time
 from importlib import metadata
 from pathlib import Path
 
-PACKAGES = ("torch", "rsl-rl-lib", "tensordict", "mujoco", "pybullet", "pin", "numpy", "pandas", "rerun-sdk")
+PACKAGES = ("torch", "rsl-rl-lib", "tensordict", "mujoco", "pybullet", "pin", "numpy", "pandas", "rerun-sdk", "onnxruntime")
 
 
 class StageError(RuntimeError):

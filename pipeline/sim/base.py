@@ -22,6 +22,15 @@ Joint position limits (the URDF's) hold in every backend's ``step``, each engine
 a soft constraint (``mjcf.py`` states its softness), PyBullet a joint-limit constraint corrected
 by ERP, Pinocchio (and the proxy) a rigid, inelastic stop resolved within the step. Parity's limit
 rollout compares them; ``forward_dynamics`` is meant for states inside the limits.
+
+Floating-base robots (``robot.floating_base``, the legged ones) carry a ``BaseState`` in their
+``JointState`` (conventions stated there) and touch one ground plane with their feet only (the
+sphere collisions of ``robot.feet``): one Coulomb coefficient per foot (``foot_friction_scale`` x
+``robot.ground_friction``), no rolling or torsional friction, no restitution. Each engine keeps its own
+contact model -- MuJoCo's soft contacts, Bullet's LCP with ERP, the proxy's rigid NCP -- which is the
+sim-to-sim contact gap the conformance suite (``pipeline.sim.conformance``) measures. A tilted ground
+(``set_ground_slope``) is realised as gravity tilted the other way: a rigid world and its gravity turned
+together are the same physics, and the states stay in the plane's frame (x downhill, z its normal).
 """
 
 from __future__ import annotations
@@ -36,24 +45,67 @@ from robots import Robot
 
 
 @dataclass(frozen=True)
-class JointState:
-    """Canonical state of N fixed-base robots, columns in ``robot.joint_names`` order.
+class BaseState:
+    """Pose and twist of N floating bases: the frame of ``robot.base_link`` (the trunk).
 
-    A floating base would add base_pos_w (N, 3), base_quat_wxyz (N, 4), base_lin_vel_w (N, 3) and
-    base_ang_vel_b (N, 3) beside these; joint columns stay as they are.
+    Every backend converts to these conventions at its boundary: MuJoCo's free joint already stores
+    them (qpos wxyz, qvel world-linear then body-angular); Pinocchio's free flyer stores xyzw and a
+    body-frame linear velocity; PyBullet reports its base link's *inertial* frame (the COM), xyzw,
+    with a world-frame angular velocity.
     """
+
+    pos_w: np.ndarray
+    """(N, 3) m: the base frame's origin, world frame."""
+    quat_wxyz: np.ndarray
+    """(N, 4): the base orientation, unit quaternion, scalar first (body-to-world)."""
+    lin_vel_w: np.ndarray
+    """(N, 3) m/s: the velocity of the base frame's origin, world axes."""
+    ang_vel_b: np.ndarray
+    """(N, 3) rad/s: the angular velocity, base axes (what an IMU's gyroscope reads)."""
+
+    def take(self, ids: np.ndarray) -> BaseState:
+        return BaseState(self.pos_w[ids], self.quat_wxyz[ids], self.lin_vel_w[ids], self.ang_vel_b[ids])
+
+    @staticmethod
+    def at_rest(pos_w: np.ndarray) -> BaseState:
+        """Upright bases at rest at ``pos_w`` (N, 3)."""
+        n = pos_w.shape[0]
+        quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+        return BaseState(np.array(pos_w, dtype=float), quat, np.zeros((n, 3)), np.zeros((n, 3)))
+
+
+@dataclass(frozen=True)
+class JointState:
+    """Canonical state of N robots, joint columns in ``robot.joint_names`` order; ``base`` holds
+    the floating base of legged robots (None for fixed-base ones)."""
 
     joint_pos: np.ndarray
     """(N, J) rad or m. Continuous joints are unwrapped angles."""
     joint_vel: np.ndarray
     """(N, J) rad/s or m/s."""
+    base: BaseState | None = None
 
     @property
     def num_envs(self) -> int:
         return self.joint_pos.shape[0]
 
     def take(self, ids: np.ndarray) -> JointState:
-        return JointState(self.joint_pos[ids], self.joint_vel[ids])
+        base = self.base.take(ids) if self.base is not None else None
+        return JointState(self.joint_pos[ids], self.joint_vel[ids], base)
+
+
+@dataclass(frozen=True)
+class FootContacts:
+    """Ground contact of N robots' feet, columns in ``robot.feet`` order (no columns without feet)."""
+
+    normal_force_n: np.ndarray
+    """(N, F) N: the ground's force on each foot along the plane normal, at the last physics step."""
+    in_contact: np.ndarray
+    """(N, F) bool: the foot pushed on the ground at the last physics step (normal force > 0)."""
+
+
+BASE_DOFS = 6
+"""Columns ahead of the joints in a floating-base ``forward_dynamics`` result."""
 
 
 class UnsupportedParamError(ParamError):
@@ -92,7 +144,23 @@ class Simulator(ABC):
     @abstractmethod
     def forward_dynamics(self, state: JointState, joint_torque: np.ndarray) -> np.ndarray:
         """Joint accelerations (N, J) at ``state`` under raw joint torques (N, J) plus the passive
-        forces (damping, friction) of the current parameters; actuators are bypassed."""
+        forces (damping, friction) of the current parameters; actuators are bypassed, and so are
+        contacts. A floating-base robot gets (N, 6 + J): first the time derivatives of the base's
+        ``lin_vel_w`` (world axes) and ``ang_vel_b`` (base axes), then the joints."""
+
+    def foot_contacts(self) -> FootContacts:
+        """Per-foot normal force and contact state at the last physics step. Robots without feet
+        get zero columns; a legged backend overrides this."""
+        if self.robot.feet:
+            raise NotImplementedError(f"the {self.name} backend does not report foot contacts")
+        empty = np.zeros((self.num_envs, 0))
+        return FootContacts(empty, empty.astype(bool))
+
+    def set_ground_slope(self, slope_rad: np.ndarray) -> None:
+        """Tilt the ground of each environment (N,) rad about the world y axis, downhill towards +x;
+        realised as gravity g (sin a, 0, -cos a) in the plane's frame (see the module docstring).
+        Takes effect at the next ``step``."""
+        raise UnsupportedParamError(f"the {self.name} backend cannot tilt the ground")
 
     @abstractmethod
     def _apply_params(self, params: ParamBatch, env_ids: np.ndarray) -> None:
@@ -160,6 +228,22 @@ class Simulator(ABC):
         expected = (n, self.robot.n_joints)
         if state.joint_pos.shape != expected or state.joint_vel.shape != expected:
             raise ValueError(f"state has shapes {state.joint_pos.shape}/{state.joint_vel.shape}, expected {expected}")
+        if self.robot.floating_base != (state.base is not None):
+            which = "needs" if self.robot.floating_base else "has no"
+            raise ValueError(f"robot '{self.robot.name}' {which} a floating base, and the state disagrees")
+        if state.base is not None:
+            b = state.base
+            shapes = (b.pos_w.shape, b.quat_wxyz.shape, b.lin_vel_w.shape, b.ang_vel_b.shape)
+            if shapes != ((n, 3), (n, 4), (n, 3), (n, 3)):
+                raise ValueError(
+                    f"base state has shapes {shapes}, expected (N, 3), (N, 4), (N, 3), (N, 3) with N = {n}"
+                )
+
+
+def gravity_in_plane(slope_rad: np.ndarray, g: float = 9.81) -> np.ndarray:
+    """(N, 3) gravity in the frame of a ground tilted by ``slope_rad`` about y (downhill +x)."""
+    slope = np.asarray(slope_rad, dtype=float).reshape(-1)
+    return g * np.stack([np.sin(slope), np.zeros_like(slope), -np.cos(slope)], axis=1)
 
 
 def actuator_demand(

@@ -1,4 +1,17 @@
-"""MuJoCo backend: N simulations in one ``mujoco.batch.Batch`` with per-simulation model fields."""
+"""MuJoCo backend: N simulations in one ``mujoco.batch.Batch`` with per-simulation model fields.
+
+Floating-base robots (``mjcf.py`` builds their free joint, ground and foot contacts): the free joint's
+qpos is [x y z qw qx qy qz] and its qvel [linear velocity, world axes; angular velocity, body axes],
+both of the base frame's origin -- ``BaseState``'s conventions as they are, so the base crosses the
+interface unconverted. Checked on mujoco 4.0.1 with a probe (a free body with its geom off the
+origin, random pose and twist): qpos[0:3] and qpos[3:7] equal ``xpos`` and ``xquat`` (wxyz) of the
+body; ``mj_objectVelocity`` of the body frame (mjOBJ_XBODY) gives qvel[0:3] as its world-frame linear
+velocity and qvel[3:6] as its local-frame angular velocity; ``mj_integratePos`` moves the position by
+h qvel[0:3] and the quaternion by q exp(h qvel[3:6] / 2) (right-multiplied: body axes); and in free
+fall with spin, integrating qacc moved the centre of mass at exactly g. So qacc[0:3] is d/dt of
+``lin_vel_w`` (the origin's acceleration, g plus the spin's centripetal terms when the COM is off the
+origin) and qacc[3:6] d/dt of ``ang_vel_b``.
+"""
 
 from __future__ import annotations
 
@@ -6,8 +19,15 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
-from pipeline.sim.base import JointState, Simulator
-from pipeline.sim.mjcf import build_model
+from pipeline.sim.base import (
+    BaseState,
+    FootContacts,
+    JointState,
+    Simulator,
+    UnsupportedParamError,
+    gravity_in_plane,
+)
+from pipeline.sim.mjcf import FREE_JOINT, build_model, foot_pair, foot_sensor
 from randomization import ParamBatch
 from robots import Robot
 
@@ -41,7 +61,25 @@ class MujocoSimulator(Simulator):
         self._fields["actuator_gainprm"] = self.batch.expand("actuator_gainprm")
         self._fields["actuator_biasprm"] = self.batch.expand("actuator_biasprm")
         self._fields["actuator_forcerange"] = self.batch.expand("actuator_forcerange")
+        if robot.floating_base:
+            self._init_floating_base()
         self.batch.reset()
+
+    def _init_floating_base(self) -> None:
+        m, r = self.model, self.robot
+        free = m.joint(FREE_JOINT).id
+        self._base_qpos = int(m.jnt_qposadr[free])
+        self._base_dof = int(m.jnt_dofadr[free])
+        self._pair_ids = np.array([m.pair(foot_pair(f.link)).id for f in r.feet], dtype=np.int64)
+        # Each foot's contact sensor reads [normal, tangent1, tangent2] force in the contact frame
+        # (normal first, positive pushing the foot out of the ground); bound before the first call,
+        # so that it is refreshed by every one of them.
+        self._normal_adr = np.array([m.sensor_adr[m.sensor(foot_sensor(f.link)).id] for f in r.feet], dtype=np.int64)
+        self._sensordata = self.batch.bind("sensordata")
+        self._fields["pair_friction"] = self.batch.expand("pair_friction")
+        self._gravity = self.batch.expand("opt.gravity")
+        self._stepped = np.zeros(self.num_envs, dtype=bool)
+        """Environments that took a physics step since their reset (their contact sensors are real)."""
 
     def reset(self, state: JointState, env_ids: np.ndarray | None = None) -> None:
         ids = self._ids(env_ids)
@@ -49,20 +87,55 @@ class MujocoSimulator(Simulator):
         self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         self._qpos[np.ix_(ids, self._qpos_adr)] = state.joint_pos
         self._qvel[np.ix_(ids, self._dof_adr)] = state.joint_vel
+        if state.base is not None:
+            a, v = self._base_qpos, self._base_dof
+            self._qpos[ids, a : a + 3] = state.base.pos_w
+            self._qpos[ids, a + 3 : a + 7] = state.base.quat_wxyz
+            self._qvel[ids, v : v + 3] = state.base.lin_vel_w
+            self._qvel[ids, v + 3 : v + 6] = state.base.ang_vel_b
         self._ctrl[ids] = 0.0
         self._xfrc[ids] = 0.0
         self.batch.forward(ids)
+        if self.robot.feet:
+            self._stepped[ids] = False
 
     def step(self, command: np.ndarray, n_substeps: int | np.ndarray | None = None) -> None:
         self._ctrl[:, self._act_ids] = self._check_command(command)
         self.batch.step(nstep=self._common_substeps(n_substeps))  # the batch steps every simulation together
+        if self.robot.feet:
+            self._stepped[:] = True
 
     def apply_link_forces(self, forces_n: np.ndarray) -> None:
         # xfrc_applied acts at the body's centre of mass, in the world frame: what a push is.
         self._xfrc[:, self._body_ids, :3] = forces_n
 
     def state(self) -> JointState:
-        return JointState(self._qpos[:, self._qpos_adr].copy(), self._qvel[:, self._dof_adr].copy())
+        base = None
+        if self.robot.floating_base:
+            a, v = self._base_qpos, self._base_dof
+            base = BaseState(
+                self._qpos[:, a : a + 3].copy(),
+                self._qpos[:, a + 3 : a + 7].copy(),
+                self._qvel[:, v : v + 3].copy(),
+                self._qvel[:, v + 3 : v + 6].copy(),
+            )
+        return JointState(self._qpos[:, self._qpos_adr].copy(), self._qvel[:, self._dof_adr].copy(), base)
+
+    def foot_contacts(self) -> FootContacts:
+        """The feet's contact sensors at the last physics step. An environment reset since its last
+        step reports no force: reset's forward pass ran with no command (PD targets 0), not physics
+        that happened."""
+        if not self.robot.feet:
+            return super().foot_contacts()
+        normal = np.where(self._stepped[:, None], self._sensordata[:, self._normal_adr], 0.0)
+        return FootContacts(normal, normal > 0.0)
+
+    def set_ground_slope(self, slope_rad: np.ndarray) -> None:
+        if not self.robot.floating_base:
+            raise UnsupportedParamError(f"robot '{self.robot.name}' is fixed to the world: it has no ground to tilt")
+        slope = np.broadcast_to(np.asarray(slope_rad, dtype=float), (self.num_envs,))
+        self._gravity[:] = gravity_in_plane(slope)
+        self.batch.set_const()  # MjOption fields feed mj_setConst (mujoco.batch.Batch.expand)
 
     def _apply_params(self, params: ParamBatch, env_ids: np.ndarray) -> None:
         r, f, nom, b, d = (
@@ -89,21 +162,35 @@ class MujocoSimulator(Simulator):
             f["actuator_gainprm"][rows, a, 0] = kp
             f["actuator_biasprm"][rows, a, 1] = -kp
             f["actuator_biasprm"][rows, a, 2] = -kd
+        if r.feet:
+            # An explicit pair's friction is the contact's, uncombined: exactly mu per foot, isotropic.
+            mu = params.foot_friction(r)
+            f["pair_friction"][rows, self._pair_ids, 0] = mu
+            f["pair_friction"][rows, self._pair_ids, 1] = mu
         # Masses, inertias and armature feed mj_setConst's derived constants.
         self.batch.set_const(env_ids)
 
     def forward_dynamics(self, state: JointState, joint_torque: np.ndarray) -> np.ndarray:
         self._check_state(state, self.num_envs)
-        qacc = np.empty_like(state.joint_pos)
+        base = state.base
+        # A floating base: its six accelerations first (qacc of the free joint, see the module docstring).
+        dofs = self._dof_adr if base is None else np.r_[np.arange(self._base_dof, self._base_dof + 6), self._dof_adr]
+        qacc = np.empty((self.num_envs, len(dofs)))
         for i in range(self.num_envs):
             model = self.batch.get_model(i)
             model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_ACTUATION
+            if base is not None:
+                model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
             data = mujoco.MjData(model)
             data.qpos[self._qpos_adr] = state.joint_pos[i]
             data.qvel[self._dof_adr] = state.joint_vel[i]
+            if base is not None:
+                a, v = self._base_qpos, self._base_dof
+                data.qpos[a : a + 7] = np.r_[base.pos_w[i], base.quat_wxyz[i]]
+                data.qvel[v : v + 6] = np.r_[base.lin_vel_w[i], base.ang_vel_b[i]]
             data.qfrc_applied[self._dof_adr] = joint_torque[i]
             mujoco.mj_forward(model, data)
-            qacc[i] = data.qacc[self._dof_adr]
+            qacc[i] = data.qacc[dofs]
         return qacc
 
     def engine_model(self, env: int) -> mujoco.MjModel:

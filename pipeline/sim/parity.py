@@ -47,7 +47,7 @@ import numpy as np
 from pipeline.sim import BACKENDS, JointState, make_simulator, simulator_class
 from pipeline.sim.reference import RigidBodyReference
 from randomization import PARAM_FIELDS, ParamBatch, PhysicsParams
-from robots import Robot
+from robots import Robot, RobotError
 
 EXACT_PAIR = frozenset({"mujoco", "pinocchio"})
 """The pair that shares one integration scheme and exact rigid-body algorithms."""
@@ -357,6 +357,11 @@ def run_parity(
     duration_s: float = 1.0,
     backends: tuple[str, ...] = BACKENDS,
 ) -> list[ParityRow]:
+    if robot.floating_base:
+        raise RobotError(
+            f"robot '{robot.name}' has a floating base: its interface check is "
+            f"`python -m pipeline conformance --robot {robot.name}` (free fall, contacts, limits)"
+        )
     rows: list[ParityRow] = []
     conditions = {"nominal": PhysicsParams(), "perturbed": perturbed_params(robot)}
     for c, (condition, params) in enumerate(conditions.items()):

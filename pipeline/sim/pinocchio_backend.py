@@ -9,28 +9,87 @@ handled here:
 - inertias are perturbed on per-environment model copies (``PinocchioModel.compose``), never in place;
 - ``aba`` knows no joint limits: the URDF position limits are hard, inelastic limits resolved here,
   in the same semi-implicit step (``_limit_velocity``).
+
+Floating-base robots (``robot.floating_base``) take their own step (``_step_floating``), batched over
+the environments; fixed-base robots never enter it. One physics step of length h:
+1. tau: the actuator law at this step's state (PD explicit, as for fixed-base robots);
+2. v_free = v + h W (tau - D v - b(q, v) + pushes), W = (M + armature + h D)^-1 from
+   ``computeMinverse`` on the implicit-damping model: joint damping implicit (MuJoCo's eulerdamp),
+   the scheme of the fixed-base step;
+3. one constraint solve (``contact.FloatingBaseConstraints``) for the impulses of everything that
+   acts within the step -- the feet against the ground (rigid Coulomb cones, per-foot mu), the
+   joints' Coulomb friction (boxes of F h) and their position limits (rigid, inelastic) -- and
+   v_next = v_free + W J^T lambda. Why one problem and not the fixed-base sequence (friction on the
+   free velocity, then limits, then contacts): a standing or walking robot's joint velocities are set
+   by its feet, so friction resolved on the free (falling) velocity would oppose a motion that the
+   contacts then remove, and could do positive work; a contact impulse could also push a joint
+   through a limit already resolved. Solved together, a joint sticks exactly when friction can hold
+   it against everything else in the step, contacts included, and no impulse passes a limit. The
+   same operator W, with h D in it, maps every impulse to its velocity change, so implicit damping
+   acts on the contact and friction impulses too, as it does in MuJoCo's step;
+4. q = integrate(q, h v_next) (SE3 exponential for the free flyer); joints that landed on a limit
+   are snapped onto it (the solve's round-off), and a joint resting on a limit keeps no velocity
+   into it below the solver tolerance.
+A solve that does not converge is still applied (its impulses are the solver's last iterate) and
+counted in ``unconverged_steps`` per environment, so that the caller can end that episode as
+diverged; non-finite states skip the solve and count too. Nothing raises inside the step loop.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pinocchio as pin
 
-from pipeline.sim.base import JointState, Simulator
-from pipeline.sim.reference import PinocchioModel, build_pinocchio_model
+from pipeline.sim.base import (
+    BASE_DOFS,
+    FootContacts,
+    JointState,
+    Simulator,
+    UnsupportedParamError,
+    gravity_in_plane,
+)
+from pipeline.sim.contact import FloatingBaseConstraints
+from pipeline.sim.reference import PinocchioModel, build_pinocchio_model, rotation_of_wxyz
 from randomization import ParamBatch
-from robots import Robot
+from robots import Robot, RobotError
 
 __all__ = ["PinocchioSimulator", "build_pinocchio_model"]
+
+SNAP_TOLERANCE = 1e-9
+"""rad or m: a dof whose limit acted and that ends this close to it is put exactly on it."""
+DEFAULT_LIMIT_SPEED = 10.0
+"""rad/s or m/s: the speed that sizes a joint limit's reach per step (``FloatingBaseConstraints``)
+where the URDF gives no velocity limit."""
 
 
 class PinocchioSimulator(Simulator):
     name = "pinocchio"
 
-    def __init__(self, robot: Robot, num_envs: int, timestep_divisor: int = 1):
+    def __init__(
+        self,
+        robot: Robot,
+        num_envs: int,
+        timestep_divisor: int = 1,
+        *,
+        contact_solver: str = "auto",
+        contact_max_iterations: int = 1000,
+        foot_radius_error_m: float = 0.0,
+        contact_compliance_m_per_n: float = 0.0,
+    ):
         """``timestep_divisor``: internal integration steps per physics step of the command
-        semantics (robot.timestep_s); the proxy integrates finer."""
+        semantics (robot.timestep_s); the proxy integrates finer. Floating-base robots only: the
+        constraint solver (``contact.FloatingBaseConstraints``: "auto", "pgs" or "admm") and its
+        iteration budget, and the proxy's contact terms (every foot sphere's radius + error; a normal
+        compliance, m/N). Fixed-base robots ignore them."""
         super().__init__(robot, num_envs)
+        self._contact_options = {
+            "solver": contact_solver,
+            "max_iterations": contact_max_iterations,
+            "normal_compliance_m_per_n": contact_compliance_m_per_n,
+        }
+        self._foot_radius_error_m = float(foot_radius_error_m)
         self.refine = timestep_divisor
         """Internal steps per physics step (``timestep_divisor``)."""
         self.dt = robot.timestep_s / self.refine
@@ -47,6 +106,9 @@ class PinocchioSimulator(Simulator):
         self._datas = [mdl.createData() for mdl in self._models]
         nv = self.model.nv
         self._lower = np.tril_indices(nv, -1)
+        flat = np.arange(nv * nv).reshape(nv, nv)
+        self._minv_lower, self._minv_upper = flat[self._lower], flat.T[self._lower]
+        """Flat indices of the strict lower triangle and of their mirrors (batched symmetrising)."""
         self._damping_v, self._friction_v = np.zeros((num_envs, nv)), np.zeros((num_envs, nv))
         # Unactuated dofs: no gains, no torque (limit 0 clamps any command there to 0).
         self._kp_v, self._kd_v, self._limit_v = (
@@ -65,21 +127,79 @@ class PinocchioSimulator(Simulator):
         self._angle = np.tile(np.array(robot.default_pose), (num_envs, 1))
         self._q = np.stack([self._layout.to_pin_q(self._angle[i]) for i in range(num_envs)])
         self._v = np.zeros((num_envs, m.nv))
+        self._link_forces: np.ndarray | None = None
+        """(N, L, 3) world forces held at the links' COMs (``apply_link_forces``); None: none."""
+        self._com_in_joint = np.zeros((num_envs, len(robot.link_names), 3))
+        """Per env and link: its (perturbed) COM in the frame of the joint it rides on, m."""
+        if robot.floating_base:
+            self._init_floating_base()
         # This class's own mapping, not an override: a subclass applies its parameters once its
         # own attributes exist.
         PinocchioSimulator._apply_params(self, self.params, np.arange(num_envs))
+
+    def _init_floating_base(self) -> None:
+        """State and constraint problem of a floating base (feet, ground, its gravity)."""
+        r, n, lay = self.robot, self.num_envs, self._layout
+        self._q[:, 2] = lay.stand_height_m()  # before the first reset: upright, feet on the ground
+        self._gravity = np.tile(self.model.gravity.linear, (n, 1))
+        """Per env: gravity in the ground plane's frame (``set_ground_slope``), m/s^2."""
+        self._mu = np.full((n, len(r.feet)), r.ground_friction)
+        """Per env and foot: the Coulomb coefficient against the ground."""
+        velocity = np.array([j.velocity_limit for j in r.joints], dtype=float)
+        speed = np.full(self.model.nv, DEFAULT_LIMIT_SPEED)
+        speed[self._v_idx] = np.where(velocity > 0, np.maximum(velocity, DEFAULT_LIMIT_SPEED), DEFAULT_LIMIT_SPEED)
+        radius = lay.foot_radius_m + self._foot_radius_error_m
+        if np.any(radius <= 0):
+            raise RobotError(f"{r.name}: a foot radius error of {self._foot_radius_error_m} m leaves no foot sphere")
+        self.constraints = FloatingBaseConstraints(
+            self.model,
+            lay.foot_frames,
+            radius,
+            self._v_idx,
+            self._lower_v,
+            self._upper_v,
+            speed,
+            self.dt,
+            n,
+            reference_q=self._q[0].copy(),  # the stand pose: upright, feet on the ground
+            **self._contact_options,
+        )
+        """The step's constraint problem (contacts, joint friction, joint limits) and its solver."""
+        self._foot_force = np.zeros((n, len(r.feet)))
+        self.unconverged_steps = np.zeros(n, dtype=np.int64)
+        """Per env: physics steps since its last reset whose constraint solve did not converge (or whose
+        state was no longer finite). Non-zero: that episode's physics is not to be trusted."""
+        self.solver_iterations = np.zeros(n, dtype=np.int64)
+        """Per env: the constraint solver's iterations at the last physics step."""
 
     # --- interface
 
     def reset(self, state: JointState, env_ids: np.ndarray | None = None) -> None:
         """Set the canonical joint state of ``env_ids`` (all by default); subclasses that hold
-        per-environment state of their own (the proxy's motor lag) clear it here."""
+        per-environment state of their own (the proxy's motor lag) clear it here. Held link forces of
+        ``env_ids`` are cleared; a floating base also forgets its warm start, contacts and its count
+        of unconverged steps."""
         ids = self._ids(env_ids)
         self._check_state(state, len(ids))
+        if state.base is not None:
+            base_q, base_v = self._layout.base_to_pin(state.base)
         for k, i in enumerate(ids):
             self._angle[i] = state.joint_pos[k]
-            self._q[i] = self._layout.to_pin_q(state.joint_pos[k])
-            self._v[i] = self._layout.to_pin_v(state.joint_vel[k])
+            if state.base is None:
+                self._q[i] = self._layout.to_pin_q(state.joint_pos[k])
+                self._v[i] = self._layout.to_pin_v(state.joint_vel[k])
+            else:
+                self._q[i] = self._layout.to_pin_q(state.joint_pos[k], base_q[k])
+                self._v[i] = self._layout.to_pin_v(state.joint_vel[k], base_v[k])
+        if self._link_forces is not None:
+            self._link_forces[ids] = 0.0
+            if not self._link_forces.any():
+                self._link_forces = None
+        if self.robot.floating_base:
+            self.constraints.reset(ids)
+            self._foot_force[ids] = 0.0
+            self.unconverged_steps[ids] = 0
+            self.solver_iterations[ids] = 0
 
     # The inner loop works in Pinocchio's velocity order ("v-order", length nv): per-environment
     # gains, limits, damping and friction are laid out there by _apply_params, so a physics step
@@ -135,26 +255,44 @@ class PinocchioSimulator(Simulator):
         return np.minimum(np.maximum(raw, -self._limit_v[i]), self._limit_v[i])
 
     def _acceleration(
-        self, i: int, q: np.ndarray, v: np.ndarray, tau: np.ndarray, dt: float, implicit: bool
+        self, i: int, q: np.ndarray, v: np.ndarray, tau: np.ndarray, dt: float, implicit: bool, fext=None
     ) -> np.ndarray:
         """Acceleration (v-order) of env i under joint torque tau with damping and friction; with
         ``implicit``, damping is integrated implicitly as MuJoCo's Euler (eulerdamp) does:
-        (M + h D) a = total force, obtained from aba by adding h D to the armature."""
+        (M + h D) a = total force, obtained from aba by adding h D to the armature. ``fext``: external
+        forces per joint (``_external_forces``), or None."""
         total = tau - self._damping_v[i] * v
         use_implicit = implicit and self._has_damping[i]
+        extra = () if fext is None else (fext,)
         if self._has_friction[i]:
-            a_free = pin.aba(self._models[i], self._datas[i], q, v, total).copy()
+            a_free = pin.aba(self._models[i], self._datas[i], q, v, total, *extra).copy()
             tau_f, minv = self._coulomb_friction(i, q, v, a_free, dt)
             if not use_implicit:
                 return a_free + minv @ tau_f
             total = total + tau_f
         model = self._implicit[i] if use_implicit else self._models[i]
-        return pin.aba(model, self._datas[i], q, v, total).copy()
+        return pin.aba(model, self._datas[i], q, v, total, *extra).copy()
+
+    def _external_forces(self, i: int, data: pin.Data) -> pin.StdVec_Force:
+        """Env i's held link forces as Pinocchio external forces, one per joint in its own frame
+        (what aba and rnea take as ``fext``), from the joint placements in ``data.oMi`` (current)."""
+        fext = pin.StdVec_Force()
+        for _ in range(self.model.njoints):
+            fext.append(pin.Force.Zero())
+        for link in np.flatnonzero(np.any(self._link_forces[i] != 0.0, axis=1)):
+            joint = self._link_frames[link][0]
+            local = data.oMi[joint].rotation.T @ self._link_forces[i, link]
+            # A force at the link's COM: in the joint frame, the force and its moment about the origin.
+            fext[joint] = fext[joint] + pin.Force(local, np.cross(self._com_in_joint[i, link], local))
+        return fext
 
     def step(self, command: np.ndarray, n_substeps: int | np.ndarray | None = None) -> None:
         command = self._check_command(command)
         h = self.dt
         substeps = self._check_substeps(n_substeps) * self.refine
+        if self.robot.floating_base:
+            self._step_floating(command, substeps)
+            return
         limited = bool(self._limited_v.any())
         vi = self._v_idx
         act_v = vi[self.robot.actuated_index]
@@ -165,8 +303,13 @@ class PinocchioSimulator(Simulator):
             model = self._models[i]
             command_v[act_v] = command[i]
             pos_v[vi] = self._angle[i]
+            pushed = self._link_forces is not None and self._link_forces[i].any()
             for _ in range(substeps[i]):
-                a = self._acceleration(i, q, v, self._actuator(i, command_v, pos_v, v, h), h, implicit=True)
+                fext = None
+                if pushed:
+                    pin.forwardKinematics(model, self._datas[i], q)
+                    fext = self._external_forces(i, self._datas[i])
+                a = self._acceleration(i, q, v, self._actuator(i, command_v, pos_v, v, h), h, implicit=True, fext=fext)
                 v = v + h * a
                 landed = None
                 if limited:
@@ -177,6 +320,95 @@ class PinocchioSimulator(Simulator):
                 if landed is not None:
                     q, pos_v, v = self._land(i, q, pos_v, v, landed)
             self._q[i], self._v[i], self._angle[i] = q, v, pos_v[vi]
+
+    # --- the floating-base step (see the module docstring)
+
+    def _step_floating(self, command: np.ndarray, substeps: np.ndarray) -> None:
+        n, nv, vi = self.num_envs, self.model.nv, self._v_idx
+        command_v = np.zeros((n, nv))
+        command_v[:, vi[self.robot.actuated_index]] = command
+        pos_v = np.zeros((n, nv))
+        pos_v[:, vi] = self._angle
+        everyone = np.arange(n)
+        for k in range(int(substeps.max())):
+            if substeps.min() > k:
+                self._physics_step_floating(everyone, slice(None), command_v, pos_v)
+            else:
+                ids = np.flatnonzero(substeps > k)
+                self._physics_step_floating(ids, ids, command_v[ids], pos_v)
+        self._angle[:] = pos_v[:, vi]
+
+    def _physics_step_floating(self, ids: np.ndarray, rows, command_v: np.ndarray, pos_v_all: np.ndarray) -> None:
+        """One physics step of envs ``ids`` (``rows``: the same as an index, a slice when all): state in
+        self._q, self._v and ``pos_v_all`` (N, nv, the canonical joint positions in v-order), advanced in
+        place."""
+        h, nv, n_feet = self.dt, self.model.nv, len(self.robot.feet)
+        q, v = self._q[rows], self._v[rows]
+        if not math.isfinite(q.sum() + v.sum()):
+            finite = np.isfinite(q).all(axis=1) & np.isfinite(v).all(axis=1)
+            self.unconverged_steps[ids[~finite]] += 1
+            ids, command_v = ids[finite], command_v[finite]
+            if ids.size == 0:
+                return
+            rows, q, v = ids, q[finite], v[finite]
+        pos_v = pos_v_all[rows]
+        n = len(ids)
+        force = self._actuator(rows, command_v, pos_v, v, h) - self._damping_v[rows] * v
+        bias = np.empty((n, nv))
+        inverse_inertia = np.empty((n, nv, nv))
+        foot_jacobian = np.empty((n, n_feet, 6, nv))
+        foot_centre = np.empty((n, n_feet, 3))
+        zero = np.zeros(nv)
+        kinematics = self.constraints.kinematics
+        forces = self._link_forces
+        for k, i in enumerate(ids.tolist()):
+            model, data = self._implicit[i], self._datas[i]
+            inverse_inertia[k] = pin.computeMinverse(model, data, q[k])  # also places the joints (oMi)
+            if forces is not None and forces[i].any():
+                bias[k] = pin.rnea(model, data, q[k], v[k], zero, self._external_forces(i, data))
+            else:
+                bias[k] = pin.rnea(model, data, q[k], v[k], zero)
+            kinematics(model, data, q[k], foot_jacobian[k], foot_centre[k])
+        # computeMinverse fills the upper triangle only.
+        flat = inverse_inertia.reshape(n, nv * nv)
+        flat[:, self._minv_lower] = flat[:, self._minv_upper]
+        v_free = v + h * np.matmul(inverse_inertia, (force - bias)[:, :, None])[:, :, 0]
+        solved = self.constraints.solve(
+            rows,
+            inverse_inertia,
+            v_free,
+            foot_jacobian,
+            foot_centre,
+            pos_v,
+            self._mu[rows],
+            self._friction_bound(rows, v),
+        )
+        v_next = solved.v_next
+        dq = h * v_next
+        for k, i in enumerate(ids.tolist()):
+            q[k] = pin.integrate(self._implicit[i], q[k], dq[k])
+        pos_v += dq
+        if solved.lower_impulse.any() or solved.upper_impulse.any():
+            self._land_floating(q, pos_v, v_next, solved)
+        self._q[rows], self._v[rows], pos_v_all[rows] = q, v_next, pos_v
+        self._foot_force[rows] = solved.normal_impulse / h
+        self.unconverged_steps[rows] += ~solved.converged
+        self.solver_iterations[rows] = solved.iterations
+
+    def _land_floating(self, q: np.ndarray, pos_v: np.ndarray, v: np.ndarray, solved) -> None:
+        """In place: dofs whose limit acted and that ended on it (to within the solve's round-off) sit
+        exactly on it, and a dof resting on its limit keeps no velocity into it (what is left there is
+        below the solver tolerance: an impact into the limit is taken by the next step's solve)."""
+        snap = SNAP_TOLERANCE
+        at_lower = (solved.lower_impulse > 0.0) & (np.abs(pos_v - self._lower_v) <= snap)
+        at_upper = (solved.upper_impulse > 0.0) & (np.abs(pos_v - self._upper_v) <= snap)
+        for limit, at, sign in ((self._lower_v, at_lower, 1.0), (self._upper_v, at_upper, -1.0)):
+            rows, dofs = np.nonzero(at)
+            pos_v[rows, dofs] = limit[dofs]
+            q[rows, self._limit_q_idx[dofs]] = limit[dofs]
+            slow = sign * v[rows, dofs] < 0.0
+            slow &= np.abs(v[rows, dofs]) <= snap / self.dt
+            v[rows[slow], dofs[slow]] = 0.0
 
     # --- joint limits
     #
@@ -265,17 +497,62 @@ class PinocchioSimulator(Simulator):
         return v + minv @ impulse, impulse
 
     def state(self) -> JointState:
-        return JointState(self._angle.copy(), self._v[:, self._v_idx].copy())
+        base = self._layout.base_from_pin(self._q, self._v) if self.robot.floating_base else None
+        return JointState(self._angle.copy(), self._v[:, self._v_idx].copy(), base)
 
     def forward_dynamics(self, state: JointState, joint_torque: np.ndarray) -> np.ndarray:
+        """Accelerations at ``state`` (contacts bypassed; held link forces too). A floating base's
+        first six columns: d/dt lin_vel_w = R (a_lin + w x v_lin) and d/dt ang_vel_b = a_ang, from
+        Pinocchio's free-flyer acceleration (a_lin, a_ang), the derivative of its base-frame twist."""
         self._check_state(state, self.num_envs)
-        out = np.empty_like(state.joint_pos)
+        lay, floating = self._layout, state.base is not None
+        out = np.empty((self.num_envs, (BASE_DOFS if floating else 0) + self.robot.n_joints))
+        if floating:
+            base_q, base_v = lay.base_to_pin(state.base)
+            rotation = rotation_of_wxyz(base_q[:, [6, 3, 4, 5]])
         for i in range(self.num_envs):
-            q = self._layout.to_pin_q(state.joint_pos[i])
-            v = self._layout.to_pin_v(state.joint_vel[i])
-            a = self._acceleration(i, q, v, self._layout.to_pin_v(joint_torque[i]), self.dt, implicit=False)
-            out[i] = a[self._v_idx]
+            if floating:
+                q = lay.to_pin_q(state.joint_pos[i], base_q[i])
+                v = lay.to_pin_v(state.joint_vel[i], base_v[i])
+            else:
+                q = lay.to_pin_q(state.joint_pos[i])
+                v = lay.to_pin_v(state.joint_vel[i])
+            a = self._acceleration(i, q, v, lay.to_pin_v(joint_torque[i]), self.dt, implicit=False)
+            if floating:
+                out[i, :3] = rotation[i] @ (a[:3] + np.cross(v[3:6], v[:3]))
+                out[i, 3:BASE_DOFS] = a[3:6]
+                out[i, BASE_DOFS:] = a[self._v_idx]
+            else:
+                out[i] = a[self._v_idx]
         return out
+
+    def foot_contacts(self) -> FootContacts:
+        """Per foot: the ground's normal impulse / dt at the last physics step (N), in contact where
+        it is positive; zeros after a reset."""
+        if not self.robot.feet:
+            return super().foot_contacts()
+        return FootContacts(self._foot_force.copy(), self._foot_force > 0.0)
+
+    def set_ground_slope(self, slope_rad: np.ndarray) -> None:
+        if not self.robot.floating_base:
+            raise UnsupportedParamError(f"robot '{self.robot.name}' is fixed to the world: it has no ground to tilt")
+        slope = np.broadcast_to(np.asarray(slope_rad, dtype=float).reshape(-1), (self.num_envs,))
+        self._gravity[:] = gravity_in_plane(slope)
+        for i in range(self.num_envs):
+            self._set_gravity(i)
+
+    def _set_gravity(self, i: int) -> None:
+        for model in (self._models[i], self._implicit[i]):
+            model.gravity.linear = self._gravity[i]
+
+    def apply_link_forces(self, forces_n: np.ndarray) -> None:
+        """Hold world-frame forces (N, L, 3) at the links' COMs until replaced (or the env is reset);
+        each physics step expresses them in the links' joint frames as ``fext`` of aba / rnea."""
+        forces = np.asarray(forces_n, dtype=np.float64)
+        expected = (self.num_envs, len(self.robot.link_names), 3)
+        if forces.shape != expected:
+            raise ValueError(f"link forces have shape {forces.shape}, expected {expected}")
+        self._link_forces = forces.copy() if np.any(forces) else None
 
     def _apply_params(self, params: ParamBatch, env_ids: np.ndarray) -> None:
         """Rebuild the models of ``env_ids`` from the nominal one at the resolved ``params`` (row k
@@ -299,6 +576,12 @@ class PinocchioSimulator(Simulator):
             implicit = model.copy()
             implicit.armature[self._v_idx] += self.dt * damping[k]
             self._implicit[i] = implicit
+            for li, (_, placement) in enumerate(self._link_frames):
+                self._com_in_joint[i, li] = placement.act(com[k, li])
+            if r.floating_base:
+                self._set_gravity(i)
+        if r.floating_base:
+            self._mu[env_ids] = params.foot_friction(r)
         vi, act_v = self._v_idx, self._v_idx[r.actuated_index]
         self._damping_v[np.ix_(env_ids, vi)] = damping
         self._friction_v[np.ix_(env_ids, vi)] = friction

@@ -14,7 +14,14 @@ never built with half a profile:
   limit (the zero-torque speed) and below 0 beyond it (back-EMF brakes the joint); torque against
   the motion (braking) stays available up to the saturation limit;
 - first-order motor lag between the commanded and the applied torque;
-- its own integration timestep (robot timestep / timestep_divisor), PD computed at that rate.
+- its own integration timestep (robot timestep / timestep_divisor), PD computed at that rate;
+- for legged robots, the proxy's contact model: the Pinocchio backend's rigid frictional contacts
+  (one NCP with the joints' friction and limits, ``pinocchio_backend``), with the profile's ground:
+  a normal compliance (a foot sinks contact_compliance_m_per_n per newton it carries), every foot
+  sphere's radius + foot_radius_error_m, the ground tilted by ground_slope_rad on top of any slope
+  the caller sets (``set_ground_slope``), and uneven ground of square tiles (``GROUND_TILE_M``)
+  with heights uniform in +-ground_step_height_m, a fixed terrain per environment
+  (``contact.TileGround``). Fixed-base robots ignore these terms.
 The loop terms (latency, control-period jitter, sensor noise, bias and quantisation) act on the
 command and observation streams, in the task environment (they are properties of the loop, not of
 physics): pass ``profile.loop`` to it.
@@ -26,9 +33,10 @@ import numpy as np
 import pinocchio as pin
 
 from pipeline.sim.base import JointState
+from pipeline.sim.contact import TileGround
 from pipeline.sim.pinocchio_backend import PinocchioSimulator
 from randomization import ParamBatch
-from randomization.profiles import RealityProfile
+from randomization.profiles import GROUND_TILE_M, RealityProfile
 from robots import Robot, RobotError
 
 REST_SPEED = 1e-3
@@ -40,9 +48,22 @@ class ProxySimulator(PinocchioSimulator):
 
     def __init__(self, robot: Robot, num_envs: int, profile: RealityProfile):
         profile = profile.validate()
-        super().__init__(robot, num_envs, timestep_divisor=profile.proxy.timestep_divisor)
+        terms = profile.proxy
+        super().__init__(
+            robot,
+            num_envs,
+            timestep_divisor=terms.timestep_divisor,
+            foot_radius_error_m=terms.foot_radius_error_m,
+            contact_compliance_m_per_n=terms.contact_compliance_m_per_n,
+        )
         self.profile = profile
-        link = profile.proxy.payload_link or robot.link_names[-1]
+        if robot.floating_base:
+            if terms.ground_step_height_m > 0:
+                self.constraints.ground_height = TileGround(GROUND_TILE_M, terms.ground_step_height_m)
+            self.set_ground_slope(np.zeros(num_envs))
+        # Unnamed, the payload rides on a legged robot's trunk (what it carries), else on the arm's
+        # last massive link (a tool).
+        link = profile.proxy.payload_link or (robot.base_link if robot.floating_base else robot.link_names[-1])
         if link not in robot.link_names:
             raise RobotError(f"profile {profile.name}: payload_link '{link}' is not a massive link of '{robot.name}'")
         self._payload_link = robot.link_names.index(link)
@@ -60,6 +81,11 @@ class ProxySimulator(PinocchioSimulator):
         # The parent applied plain nominal parameters; now the profile's world: its physics terms
         # on nominal, and the payload.
         self.set_params(ParamBatch.nominal(robot, num_envs))
+
+    def set_ground_slope(self, slope_rad: np.ndarray) -> None:
+        """Tilt the ground by ``slope_rad`` (N,) plus the profile's ground_slope_rad."""
+        slope = np.broadcast_to(np.asarray(slope_rad, dtype=float).reshape(-1), (self.num_envs,))
+        super().set_ground_slope(slope + self.profile.proxy.ground_slope_rad)
 
     def reset(self, state: JointState, env_ids: np.ndarray | None = None) -> None:
         """Set the joint state of ``env_ids`` and clear their motor lag (applied torque 0)."""

@@ -14,7 +14,13 @@ simulator builds its per-environment models with it too. Traps handled here:
   be re-added, not scaled in the merged body);
 - ``aba`` uses ``model.armature`` but not ``model.damping`` or ``model.friction``: viscous damping
   and Coulomb friction are joint torques added by the caller;
-- ``crba`` and ``computeMinverse`` fill the upper triangle only.
+- ``crba`` and ``computeMinverse`` fill the upper triangle only;
+- a floating-base robot (``robot.floating_base``) is built with ``pin.JointModelFreeFlyer()`` at its
+  root (the physics URDF is rooted at the base link, the Go1's trunk, which becomes the root joint's
+  body). Its q starts with [x y z qx qy qz qw] (the quaternion xyzw, scalar last) and its v with
+  [linear, angular], both in the base (LOCAL) frame; ``BaseState`` holds a wxyz quaternion, the
+  linear velocity in world axes and the angular velocity in base axes, so at the boundary
+  lin_vel_w = R v[0:3] and ang_vel_b = v[3:6] (``base_to_pin`` / ``base_from_pin``).
 """
 
 from __future__ import annotations
@@ -22,13 +28,19 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from pipeline.sim.base import wrap_to_pi
+from pipeline.sim.base import BaseState, wrap_to_pi
 from randomization import ParamBatch, PhysicsParams
 from robots import Robot, RobotError
 
+FOOT_FRAME_SUFFIX = "__foot_sphere"
+"""Name suffix of the frame added at each foot sphere's centre (an OP_FRAME on the foot link's joint)."""
+
 
 def build_pinocchio_model(robot: Robot) -> pin.Model:
+    """The robot's Pinocchio model from its physics URDF; a free-flyer root for a floating base."""
     try:
+        if robot.floating_base:
+            return pin.buildModelFromXML(robot.urdf.physics_urdf, pin.JointModelFreeFlyer())
         return pin.buildModelFromXML(robot.urdf.physics_urdf)
     except (RuntimeError, ValueError) as exc:
         raise RobotError(f"{robot.name}: Pinocchio cannot load the URDF ({str(exc).splitlines()[0]})") from None
@@ -42,7 +54,8 @@ class PinocchioModel:
     def __init__(self, robot: Robot):
         self.robot = robot
         self.model = build_pinocchio_model(robot)
-        """The nominal model, as Pinocchio reads the URDF (never modified)."""
+        """The nominal model, as Pinocchio reads the URDF (plus, for a floating robot, a frame at each
+        foot sphere added below; never modified after that)."""
         m = self.model
         self.joint_ids = [m.getJointId(n) for n in robot.joint_names]
         self.q_idx = np.array([m.idx_qs[i] for i in self.joint_ids])
@@ -51,15 +64,37 @@ class PinocchioModel:
         """Per canonical joint: its index in v ("v-order")."""
         self.continuous = np.array([m.nqs[i] == 2 for i in self.joint_ids])
         """Per canonical joint: a continuous joint, (cos, sin) in q."""
+        self.floating = robot.floating_base
+        self.foot_frames: list[int] = []
+        """Per foot (``robot.feet`` order): the id of a frame at its sphere's centre (floating robots)."""
+        self.foot_joints = np.zeros(0, dtype=np.int64)
+        """Per foot: the joint its sphere rides on."""
+        self.foot_radius_m = np.array([f.radius_m for f in robot.feet], dtype=float)
+        if self.floating:
+            if m.joints[1].shortname() != "JointModelFreeFlyer" or m.idx_qs[1] != 0 or m.idx_vs[1] != 0:
+                raise RobotError(f"{robot.name}: the Pinocchio model's root is not a free flyer at q[0:7], v[0:6]")
+            # Frames added to the nominal model reach every copy (compose); they do not change dynamics.
+            for foot in robot.feet:
+                link = m.frames[m.getFrameId(foot.link, pin.FrameType.BODY)]  # a reference: used before addFrame
+                centre = pin.SE3(link.placement) * pin.SE3(np.eye(3), np.array(foot.centre_m, dtype=float))
+                frame = pin.Frame(foot.link + FOOT_FRAME_SUFFIX, int(link.parentJoint), centre, pin.FrameType.OP_FRAME)
+                self.foot_frames.append(int(m.addFrame(frame, False)))
+            self.foot_joints = np.array([m.frames[f].parentJoint for f in self.foot_frames], dtype=np.int64)
         # Each massive moving link: the joint it rides on and its placement in that joint's frame.
+        # A floating base's own links (the trunk and what is bolted to it) ride the root joint (1).
+        # Copies: ``m.frames[k]`` and its placement are references into the model's frame vector,
+        # which ``addFrame`` reallocates.
         self.link_frames: list[tuple[int, pin.SE3]] = []
         for name in robot.link_names:
             frame = m.frames[m.getFrameId(name, pin.FrameType.BODY)]
-            self.link_frames.append((frame.parentJoint, frame.placement))
+            self.link_frames.append((int(frame.parentJoint), pin.SE3(frame.placement)))
 
-    def to_pin_q(self, joint_pos: np.ndarray) -> np.ndarray:
-        """Pinocchio configuration (nq,) of canonical joint positions (J,)."""
+    def to_pin_q(self, joint_pos: np.ndarray, base_q: np.ndarray | None = None) -> np.ndarray:
+        """Pinocchio configuration (nq,) of canonical joint positions (J,); a floating base at
+        ``base_q`` (7,) (a row of ``base_to_pin``), or upright at the origin when None."""
         q = pin.neutral(self.model)
+        if base_q is not None:
+            q[:7] = base_q
         for k, (iq, cont) in enumerate(zip(self.q_idx, self.continuous, strict=True)):
             if cont:
                 q[iq], q[iq + 1] = np.cos(joint_pos[k]), np.sin(joint_pos[k])
@@ -77,11 +112,41 @@ class PinocchioModel:
             out[c] = previous[c] + wrap_to_pi(angle - previous[c])
         return out
 
-    def to_pin_v(self, joint_vel: np.ndarray) -> np.ndarray:
-        """A v-order vector (nv,) of canonical joint values (J,): velocities, accelerations, torques."""
+    def to_pin_v(self, joint_vel: np.ndarray, base_v: np.ndarray | None = None) -> np.ndarray:
+        """A v-order vector (nv,) of canonical joint values (J,): velocities, accelerations, torques;
+        a floating base's twist ``base_v`` (6,) (a row of ``base_to_pin``) ahead of them, else zeros."""
         v = np.zeros(self.model.nv)
         v[self.v_idx] = joint_vel
+        if base_v is not None:
+            v[:6] = base_v
         return v
+
+    @staticmethod
+    def base_to_pin(base: BaseState) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 7) free-flyer configurations [x y z qx qy qz qw] and (N, 6) twists [linear, angular] in
+        base axes, of canonical base states (quaternion normalised here)."""
+        quat = np.asarray(base.quat_wxyz, dtype=float)
+        quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+        rotation = rotation_of_wxyz(quat)
+        q7 = np.concatenate([base.pos_w, quat[:, 1:], quat[:, :1]], axis=1)
+        lin_b = np.einsum("nji,nj->ni", rotation, base.lin_vel_w)  # R^T v_w
+        return q7, np.concatenate([lin_b, base.ang_vel_b], axis=1)
+
+    @staticmethod
+    def base_from_pin(q: np.ndarray, v: np.ndarray) -> BaseState:
+        """Canonical base states of (N, nq) configurations and (N, nv) velocities (free flyer first)."""
+        quat = np.concatenate([q[:, 6:7], q[:, 3:6]], axis=1)
+        lin_w = np.einsum("nij,nj->ni", rotation_of_wxyz(quat), v[:, :3])  # R v_b
+        return BaseState(q[:, :3].copy(), quat, lin_w, v[:, 3:6].copy())
+
+    def stand_height_m(self) -> float:
+        """Base height (m) at which, upright and in ``robot.default_pose``, the lowest foot sphere
+        touches the ground z = 0 (floating robots)."""
+        data = self.model.createData()
+        q = self.to_pin_q(np.array(self.robot.default_pose))
+        pin.framesForwardKinematics(self.model, data, q)
+        bottoms = [data.oMf[f].translation[2] - r for f, r in zip(self.foot_frames, self.foot_radius_m, strict=True)]
+        return float(-min(bottoms))
 
     def compose(
         self, mass_kg: np.ndarray, com_m: np.ndarray, inertia_kgm2: np.ndarray, armature: np.ndarray
@@ -110,6 +175,22 @@ class PinocchioModel:
         mass = pin.crba(model, data, self.to_pin_q(joint_pos))
         mass = np.triu(mass) + np.triu(mass, 1).T  # Pinocchio fills the upper triangle only
         return mass[np.ix_(self.v_idx, self.v_idx)]
+
+
+def rotation_of_wxyz(quat: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotation matrices (body to world) of (N, 4) unit quaternions, scalar first."""
+    w, x, y, z = quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3]
+    out = np.empty((quat.shape[0], 3, 3))
+    out[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    out[:, 0, 1] = 2 * (x * y - w * z)
+    out[:, 0, 2] = 2 * (x * z + w * y)
+    out[:, 1, 0] = 2 * (x * y + w * z)
+    out[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    out[:, 1, 2] = 2 * (y * z - w * x)
+    out[:, 2, 0] = 2 * (x * z - w * y)
+    out[:, 2, 1] = 2 * (y * z + w * x)
+    out[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return out
 
 
 class RigidBodyReference:

@@ -1,7 +1,8 @@
 """Evaluate stage: one policy, through its saved contract, in worlds it was not trained in.
 
 ``evaluate(policy_dir, out_dir, ...)`` reads ``policy.pt`` + ``policy.json`` only (no rsl-rl), and
-runs paired episodes — the same initial states, goals, noise draws and episode count — in:
+runs paired episodes (a policy with memory is driven by its contract's rule in every backend, reset
+at every episode boundary) — the same initial states, goals, noise draws and episode count — in:
 the source (MuJoCo nominal), MuJoCo under the training DR distribution, PyBullet nominal, and the
 Pinocchio reality proxy at each profile; plus per-parameter robustness sweeps in the proxy.
 
@@ -124,10 +125,12 @@ class Results:
 
 
 def load_policy(policy_dir: Path) -> tuple[Policy, PolicyContract]:
-    """The TorchScript policy and its contract, or a ContractError naming what is wrong."""
+    """The TorchScript policy (its memory driven as its contract says) and its contract, or a
+    ContractError naming what is wrong: a network whose inputs, widths or recurrent state do not
+    match the contract's memory is refused before any episode."""
     policy_dir = Path(policy_dir)
     contract = PolicyContract.load(policy_dir / "policy.json")
-    return load_torchscript(policy_dir / "policy.pt", contract.obs_dim, contract.num_actions), contract
+    return load_torchscript(policy_dir / "policy.pt", contract), contract
 
 
 def check_contract(contract: PolicyContract) -> tuple[robots.Robot, Task]:
@@ -143,6 +146,8 @@ def check_contract(contract: PolicyContract) -> tuple[robots.Robot, Task]:
         raise ContractError(f"policy.json: {exc}") from None
     expected = task.contract()
     for field in dataclasses.fields(PolicyContract):
+        if field.name == "memory":
+            continue  # the policy's own, checked against its network by load_policy
         if getattr(expected, field.name) != getattr(contract, field.name):
             raise ContractError(
                 f"policy.json: {field.name} does not match task '{task.name}' "

@@ -5,18 +5,26 @@ renamed at the end, so an interrupted run leaves nothing half written:
 
     policy.pt          TorchScript policy, observation normaliser inside (deterministic output)
     policy.onnx        the same policy in ONNX (input "obs")
-    policy.json        the observation/action contract: all an evaluator needs
+    policy.json        the observation/action contract (memory included): all an evaluator needs
     checkpoint.pt      rsl-rl checkpoint (for --resume)
     train_log.parquet  one row per iteration
     tensorboard/       TensorBoard event files
     config.json        the resolved config
     manifest.json      git commit, package versions, seeds, command line
     summary.json       final deterministic evaluation in the training domain, timings
+
+With ``[policy] memory``: a history-K policy's exports take the K stacked observations
+``(N, K * obs_dim)``; a gru/lstm policy's take the recurrent state as explicit inputs and outputs,
+``(obs, h[, c]) -> (actions, h[, c])`` (ONNX: ``obs, h_in[, c_in] -> actions, h_out[, c_out]``),
+for any batch N (see pipeline.policy_io). Both exports have a dynamic batch; the memoryless ONNX
+export stays rsl-rl's own (batch 1), byte for byte as before memory existed.
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
+import dataclasses
 import io
 import logging
 import time
@@ -41,10 +49,10 @@ from pipeline.artifacts import (
     write_train_log,
     write_train_summary,
 )
-from pipeline.config import Config
+from pipeline.config import Config, policy_memory
 from pipeline.env import TaskEnv
 from pipeline.metrics import normalised_score
-from pipeline.policy_io import load_torchscript
+from pipeline.policy_io import NO_MEMORY, ContractError, Policy, PolicyContract, load_torchscript, onnx_names
 from pipeline.rollout import run_episodes, zero_action_policy
 from pipeline.sim import make_simulator
 from pipeline.tasks import Task, make_task
@@ -70,6 +78,9 @@ def _quiet_onnx_exporter():
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FutureWarning)  # torch's own pytree deprecation, inside export
+            # torch.export notes that nn.GRU/LSTM assign their flat weights during tracing: harmless.
+            warnings.filterwarnings("ignore", "The tensor attributes", UserWarning)
+            warnings.filterwarnings("ignore", ".*The axis name", UserWarning)  # one batch axis, shared by every input
             yield
     finally:
         log.setLevel(level)
@@ -97,12 +108,86 @@ def evaluate_in_training_domain(config: Config, policy, episodes: int) -> dict:
     }
 
 
+class _GRUStep(torch.nn.Module):
+    """rsl-rl's GRU ``RNNModel`` as one explicit step, ``(obs, h) -> (actions, h)``, for any batch.
+
+    rsl-rl's own export (``RNNModel.as_jit``) keeps a batch-1 hidden state inside the module: it can
+    drive neither N environments nor an evaluator that must reset one of them, and the state is
+    invisible to the contract. The layers are rsl-rl's, copied as its export copies them."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.obs_normalizer = copy.deepcopy(model.obs_normalizer).cpu()
+        self.rnn = copy.deepcopy(model.rnn.rnn).cpu()
+        self.mlp = copy.deepcopy(model.mlp).cpu()
+        self.deterministic_output = model.distribution.as_deterministic_output_module()
+
+    def forward(self, obs: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x, h = self.rnn(self.obs_normalizer(obs).unsqueeze(0), h)
+        return self.deterministic_output(self.mlp(x.squeeze(0))), h
+
+
+class _LSTMStep(_GRUStep):
+    """rsl-rl's LSTM ``RNNModel`` as one explicit step, ``(obs, h, c) -> (actions, h, c)``."""
+
+    def forward(  # type: ignore[override]
+        self, obs: torch.Tensor, h: torch.Tensor, c: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        x, (h, c) = self.rnn(self.obs_normalizer(obs).unsqueeze(0), (h, c))
+        return self.deterministic_output(self.mlp(x.squeeze(0))), h, c
+
+
+def export_torchscript(runner: OnPolicyRunner, contract: PolicyContract, folder: Path) -> None:
+    """``folder/policy.pt``: rsl-rl's export (memoryless or history), or the explicit recurrent step."""
+    memory = contract.memory
+    if not memory.recurrent:
+        runner.export_policy_to_jit(str(folder), "policy.pt")
+        return
+    step = (_LSTMStep if memory.kind == "lstm" else _GRUStep)(runner.alg.get_policy()).eval()
+    torch.jit.script(step).save(str(folder / "policy.pt"))
+
+
+def export_onnx(runner: OnPolicyRunner, contract: PolicyContract, folder: Path) -> None:
+    """``folder/policy.onnx`` with the TorchScript export's signature and a dynamic batch (the
+    memoryless one stays rsl-rl's own export, batch 1, as before memory existed)."""
+    memory = contract.memory
+    with _quiet_onnx_exporter():
+        if memory == NO_MEMORY:
+            runner.export_policy_to_onnx(str(folder), "policy.onnx")
+            return
+        policy = runner.alg.get_policy()
+        if memory.recurrent:
+            module = (_LSTMStep if memory.kind == "lstm" else _GRUStep)(policy)
+        else:
+            module = policy.as_onnx(verbose=False)
+        module = module.cpu().eval()
+        inputs, outputs = onnx_names(memory)
+        # A batch of 2, not 1: torch.export specialises dimensions of size 1 and would fix the batch.
+        dummy = (torch.zeros(2, contract.input_dim), *(torch.zeros(memory.state_shape(2)) for _ in memory.state_names))
+        batch = torch.export.Dim("N")
+        batch_axes = ({0: batch}, *({1: batch} for _ in memory.state_names))  # obs (N, ...), state (layers, N, hidden)
+        with contextlib.redirect_stdout(io.StringIO()):  # the exporter reports its passes on stdout
+            torch.onnx.export(
+                module,
+                dummy,
+                str(folder / "policy.onnx"),
+                input_names=inputs,
+                output_names=outputs,
+                dynamic_shapes=batch_axes,
+                opset_version=18,
+                external_data=False,
+                verbose=False,
+            )
+
+
 @dataclass
 class _Session:
     """What one training run holds between set-up, the loop and the export."""
 
     config: Config
     task: Task
+    contract: PolicyContract
+    """The task's contract with the policy's memory: what policy.json records."""
     venv: RslRlVecEnv
     runner: OnPolicyRunner
     iterations: int
@@ -130,6 +215,16 @@ def _check_request(config: Config, out_dir: Path, iterations: int | None, device
         raise StageError(f"--resume: {out_dir / 'checkpoint.pt'} does not exist")
     if out_dir.exists() and not resume:
         raise StageError(f"{out_dir} already exists; choose another --out, delete it, or pass --resume")
+    if resume:
+        try:
+            previous = PolicyContract.load(out_dir / "policy.json").memory
+        except ContractError as exc:
+            raise StageError(f"--resume: {exc}") from None
+        wanted = policy_memory(config.policy)
+        if previous != wanted:
+            raise StageError(
+                f"--resume: {out_dir} holds a policy with memory '{previous.spec}', the config asks for '{wanted.spec}'"
+            )
     return iterations, device
 
 
@@ -139,11 +234,12 @@ def _set_up(config: Config, out_dir: Path, iterations: int, device: str, resume:
     _seed_everything(seed)
     robot = robots.load(config.experiment.robot)
     task = make_task(config.experiment.task, robot)
+    contract = dataclasses.replace(task.contract(), memory=policy_memory(config.policy))
     sim = make_simulator("mujoco", robot, config.env.num_envs, threads=config.env.threads)
-    venv = RslRlVecEnv(TaskEnv(task, sim, config.randomization, seed), device)
+    venv = RslRlVecEnv(TaskEnv(task, sim, config.randomization, seed), device, contract.memory)
     with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model architecture
         runner = OnPolicyRunner(venv, runner_config(config), log_dir=None, device=device)
-    session = _Session(config, task, venv, runner, iterations)
+    session = _Session(config, task, contract, venv, runner, iterations)
     if resume:
         runner.load(str(out_dir / "checkpoint.pt"), map_location=device)
         session.start_iteration = runner.current_learning_iteration
@@ -177,8 +273,7 @@ def _iteration(session: _Session, it: int, tmp: Path) -> dict:
     }
     interval = config.train.eval_interval
     if interval and (it + 1 - session.start_iteration) % interval == 0 and session.time_to_threshold_s is None:
-        runner.export_policy_to_jit(str(tmp), "policy.pt")
-        quick = evaluate_in_training_domain(config, load_torchscript(tmp / "policy.pt"), QUICK_EVAL_EPISODES)
+        quick = evaluate_in_training_domain(config, _exported_policy(session, tmp), QUICK_EVAL_EPISODES)
         row["eval_success_rate"] = quick["success_rate"]
         if row["eval_success_rate"] >= config.train.success_threshold:
             session.time_to_threshold_s = session.train_time_s
@@ -211,21 +306,27 @@ def _loop(session: _Session, tmp: Path, progress: bool) -> None:
     writer.close()
 
 
+def _exported_policy(session: _Session, tmp: Path) -> Policy:
+    """The TorchScript export of the current policy, read back through its contract (as an
+    evaluator reads it: the memory driven by policy_io, the export probed against the contract)."""
+    export_torchscript(session.runner, session.contract, tmp)
+    return load_torchscript(tmp / "policy.pt", session.contract)
+
+
 def _export(session: _Session, tmp: Path) -> TrainSummary:
     """Checkpoint, TorchScript and ONNX policies, contract, log, config, final evaluation, summary."""
     config, runner = session.config, session.runner
     runner.save(str(tmp / "checkpoint.pt"))
-    runner.export_policy_to_jit(str(tmp), "policy.pt")
-    with _quiet_onnx_exporter():
-        runner.export_policy_to_onnx(str(tmp), "policy.onnx")
-    session.task.contract().save(tmp / "policy.json")
+    policy = _exported_policy(session, tmp)
+    export_onnx(runner, session.contract, tmp)
+    session.contract.save(tmp / "policy.json")
     log = pd.DataFrame(session.rows)
     previous = session.previous_log
     if previous is not None:
         log = pd.concat([previous, log], ignore_index=True)
     write_train_log(tmp, log)
     write_train_config(tmp, config.to_dict())
-    evaluation = evaluate_in_training_domain(config, load_torchscript(tmp / "policy.pt"), config.train.eval_episodes)
+    evaluation = evaluate_in_training_domain(config, policy, config.train.eval_episodes)
     total = session.start_iteration + session.iterations
     summary = TrainSummary.from_dict(
         {

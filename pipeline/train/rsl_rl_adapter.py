@@ -2,6 +2,12 @@
 
 rsl-rl's config schema changed across versions and the runner writes into the dict it is given,
 so ``runner_config`` builds a fresh dict for every runner from our frozen config.
+
+Memory (``[policy] memory``): a history policy is rsl-rl's ``MLPModel`` on the stacked observations
+(``RslRlVecEnv`` stacks them with the contract's ``ObservationHistory``, resetting an environment's
+history when it resets); a gru/lstm policy is rsl-rl's ``RNNModel`` (``rnn_type``, ``rnn_hidden_dim``,
+``rnn_num_layers``), whose hidden state PPO resets from ``dones`` after every step
+(``PPO.process_env_step`` -> ``RNNModel.reset(dones)``) and trains on padded trajectories.
 """
 
 from __future__ import annotations
@@ -11,16 +17,21 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from pipeline.config import Config
+from pipeline.config import Config, policy_memory
 from pipeline.env import StepResult, TaskEnv
+from pipeline.policy_io import NO_MEMORY, Memory, ObservationHistory
 
 
 class RslRlVecEnv(VecEnv):
     """rsl-rl's VecEnv over a TaskEnv: TensorDict groups 'policy' (actor) and 'critic' (privileged),
-    rewards of shape (N,), time_outs for bootstrapping, episode statistics in extras['log']."""
+    rewards of shape (N,), time_outs for bootstrapping, episode statistics in extras['log'].
 
-    def __init__(self, env: TaskEnv, device: str = "cpu"):
+    With a history ``memory`` the 'policy' group is the last K observations stacked (oldest first),
+    each environment's history starting afresh with the first observation of each of its episodes."""
+
+    def __init__(self, env: TaskEnv, device: str = "cpu", memory: Memory = NO_MEMORY):
         self.env = env
+        self.history = ObservationHistory(memory.history_length) if memory.kind == "history" else None
         self.num_envs = env.n
         self.num_actions = env.contract.num_actions
         self.max_episode_length = env.task.episode_steps
@@ -32,6 +43,8 @@ class RslRlVecEnv(VecEnv):
         self._obs = self._to_tensordict(*env.observe())
 
     def _to_tensordict(self, obs: np.ndarray, privileged: np.ndarray) -> TensorDict:
+        if self.history is not None:
+            obs = self.history.push(obs)
         return TensorDict(
             {
                 "policy": torch.as_tensor(obs, dtype=torch.float32, device=self.device),
@@ -46,6 +59,8 @@ class RslRlVecEnv(VecEnv):
 
     def step(self, actions: torch.Tensor):
         result: StepResult = self.env.step(actions.detach().cpu().numpy().astype(np.float64))
+        if self.history is not None:
+            self.history.reset(result.episodes["env"])  # result.obs starts their next episodes
         self._obs = self._to_tensordict(result.obs, result.privileged)
         self.episode_length_buf = torch.as_tensor(self.env.step_count, device=self.device)
         rewards = torch.as_tensor(result.reward, dtype=torch.float32, device=self.device)
@@ -63,7 +78,8 @@ class RslRlVecEnv(VecEnv):
 def runner_config(config: Config) -> dict:
     """A fresh rsl-rl 5.5.1 OnPolicyRunner config (the runner mutates the dict it is given)."""
     p, ppo = config.policy, config.ppo
-    return {
+    memory = policy_memory(p)
+    cfg = {
         "num_steps_per_env": ppo.num_steps_per_env,
         "save_interval": config.train.save_interval,
         "obs_groups": {"actor": ["policy"], "critic": ["critic"]},
@@ -96,3 +112,16 @@ def runner_config(config: Config) -> dict:
             "obs_normalization": True,
         },
     }
+    if memory.kind == "history":
+        # The critic sees the actor's history too, beside its privileged (noise-free) observation.
+        cfg["obs_groups"]["critic"] = ["policy", "critic"]
+    elif memory.recurrent:
+        # rsl-rl's recurrent actor-critic: both models are RNNModels (a GRU/LSTM before the MLP head).
+        for model in ("actor", "critic"):
+            cfg[model] |= {
+                "class_name": "RNNModel",
+                "rnn_type": memory.kind,
+                "rnn_hidden_dim": memory.rnn_hidden_size,
+                "rnn_num_layers": memory.rnn_layers,
+            }
+    return cfg

@@ -10,7 +10,7 @@ import pytest
 import robots
 from randomization import PARAM_FIELDS, PRESETS, DomainRandomization, ParamBatch, ParamError, Range, resolve
 
-ROBOTS = {name: robots.load(name) for name in ("panda", "cartpole")}
+ROBOTS = {name: robots.load(name) for name in ("panda", "cartpole", "go1")}
 HIGH = PRESETS["high"]
 
 
@@ -31,7 +31,8 @@ def test_same_seed_same_samples_different_seed_differs(robot_name):
     c = HIGH.sample_params(robot, 8, np.random.default_rng(4))
     assert_batches_equal(a, b)
     for name in PARAM_FIELDS:
-        assert not np.array_equal(getattr(a, name), getattr(c, name)), name
+        if getattr(a, name).size:  # a robot without feet has no foot columns
+            assert not np.array_equal(getattr(a, name), getattr(c, name)), name
 
 
 @pytest.mark.parametrize("robot_name", ROBOTS)
@@ -48,11 +49,18 @@ def test_every_sample_within_its_range_with_documented_shapes(robot_name):
         "joint_armature_delta": (n, nj),
         "pd_gain_scale": (n, na),
         "torque_limit_scale": (n, na),
+        "foot_friction_scale": (n, len(robot.feet)),
     }
     for name, values in arrays(batch).items():
         r = getattr(HIGH, name)
         assert values.shape == shapes[name], name
+        if name == "link_mass_scale" and robot.floating_base:
+            continue  # the base payload scales the base link's mass beyond the range (its own test)
         assert np.all((values >= r.low) & (values <= r.high)), name
+        if name == "foot_friction_scale":
+            # One ground per environment: one draw shared by its feet, independent across environments.
+            assert np.all(values == values[:, :1]) and np.unique(values).size == (n if values.size else 0)
+            continue
         # Independent per env / link / joint / axis: not one value broadcast.
         assert np.unique(values).size == values.size, name
     batch.validate(robot)
@@ -153,6 +161,19 @@ def test_resolve_presets_and_overrides():
     with pytest.raises(ParamError) as info:
         resolve("extreme", None)
     assert str(info.value) == "randomization.preset: unknown preset 'extreme' (choose from none, low, medium, high)"
+
+
+def test_base_payload_scales_the_base_mass_of_legged_robots_only():
+    go1, panda = robots.load("go1"), robots.load("panda")
+    dr = DomainRandomization(base_payload_kg=Range(2.0, 2.0))
+    base = go1.link_names.index(go1.base_link)
+    trunk_kg = next(li.mass_kg for li in go1.urdf.inertials if li.name == "trunk")
+    batch = dr.sample_params(go1, 4, np.random.default_rng(0))
+    np.testing.assert_allclose(batch.link_mass_kg(go1)[:, base], trunk_kg + 2.0)
+    others = np.delete(batch.link_mass_scale, base, axis=1)
+    assert np.all(others == 1.0)
+    fixed = dr.sample_params(panda, 4, np.random.default_rng(0))
+    assert np.all(fixed.link_mass_scale == 1.0)
 
 
 def test_presets_grow_with_level():

@@ -34,7 +34,12 @@ def one_link(inertial: str, joint: str = GOOD_JOINT) -> str:
         (one_link('<inertial><mass value="1"/><inertia ixx="1" iyy="1" izz="3"/></inertial>'), "triangle inequality"),
         (one_link('<inertial><mass value="nan"/><inertia ixx="1" iyy="1" izz="1"/></inertial>'), "finite"),
         (one_link(rod(), GOOD_JOINT.replace('link="l"', 'link="missing"')), "is not defined"),
-        (one_link(rod(), GOOD_JOINT.replace('type="revolute"', 'type="floating"')), "fixed-base"),
+        (
+            one_link(rod(), GOOD_JOINT)[: -len("</robot>")]
+            + f'<link name="m">{rod()}</link><joint name="f" type="floating"><parent link="l"/><child link="m"/></joint></robot>',
+            "floating below the root",
+        ),
+        (one_link(rod(), GOOD_JOINT.replace('type="revolute"', 'type="planar"')), "planar"),
         (one_link(rod(), GOOD_JOINT.replace('lower="-1" upper="1"', 'lower="1" upper="-1"')), "above upper limit"),
     ],
 )

@@ -7,7 +7,7 @@ import pytest
 
 import robots
 from pipeline.sim import BACKENDS, JointState, make_simulator
-from tests.support import ROBOT_NAMES
+from tests.support import ROBOT_NAMES, state_of
 
 N = 3
 
@@ -27,7 +27,7 @@ def _random_commands(robot, steps, seed):
 def _start(robot, seed=0):
     rng = np.random.default_rng(seed)
     pos = np.array(robot.default_pose) + rng.uniform(-0.05, 0.05, size=(N, robot.n_joints))
-    return JointState(pos, rng.uniform(-0.1, 0.1, size=(N, robot.n_joints)))
+    return state_of(robot, pos, rng.uniform(-0.1, 0.1, size=(N, robot.n_joints)), rng)
 
 
 def _run(backend, robot, steps=10, seed=0):
@@ -52,6 +52,10 @@ def test_shapes_finiteness_and_determinism(backend, name, request):
         assert np.all(np.isfinite(a.joint_pos)) and np.all(np.isfinite(a.joint_vel))
         np.testing.assert_array_equal(a.joint_pos, b.joint_pos)  # same seed, same bytes
         np.testing.assert_array_equal(a.joint_vel, b.joint_vel)
+        assert (a.base is None) == (not robot.floating_base)
+        if a.base is not None:
+            for field in ("pos_w", "quat_wxyz", "lin_vel_w", "ang_vel_b"):
+                np.testing.assert_array_equal(getattr(a.base, field), getattr(b.base, field))
     assert not np.allclose(first[-1].joint_pos, first[0].joint_pos)  # it moved
 
 
@@ -65,8 +69,12 @@ def test_reset_then_state_is_the_canonical_state(backend, name, request):
     state = sim.state()
     np.testing.assert_allclose(state.joint_pos, start.joint_pos, atol=1e-12)
     np.testing.assert_allclose(state.joint_vel, start.joint_vel, atol=1e-12)
+    if robot.floating_base:
+        for field in ("pos_w", "quat_wxyz", "lin_vel_w", "ang_vel_b"):
+            np.testing.assert_allclose(getattr(state.base, field), getattr(start.base, field), atol=1e-9, err_msg=field)
     # Resetting a subset leaves the others alone.
-    other = JointState(start.joint_pos[:1] + 0.01, start.joint_vel[:1])
+    other = start.take(np.array([0]))
+    other = JointState(other.joint_pos + 0.01, other.joint_vel, other.base)
     sim.reset(other, env_ids=[1])
     after = sim.state()
     np.testing.assert_allclose(after.joint_pos[1], other.joint_pos[0], atol=1e-12)
@@ -81,6 +89,9 @@ def test_backends_agree_step_by_step(name, request):
     for backend in ("pybullet", "pinocchio"):
         for ref, other in zip(runs["mujoco"], runs[backend], strict=True):
             np.testing.assert_allclose(other.joint_pos, ref.joint_pos, atol=1e-3)
+            if robot.floating_base:  # airborne: no contact model in play, the base must agree too
+                np.testing.assert_allclose(other.base.pos_w, ref.base.pos_w, atol=1e-3)
+                np.testing.assert_allclose(other.base.quat_wxyz, ref.base.quat_wxyz, atol=1e-3)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

@@ -11,7 +11,7 @@ import pytest
 import robots
 from pipeline.sim import JointState, make_simulator
 from randomization.profiles import PROFILES, make_profile
-from tests.support import ROBOT_NAMES
+from tests.support import ROBOT_NAMES, state_of
 
 # --- the torque-speed limit
 
@@ -116,10 +116,13 @@ def _pressed_joint(robot: robots.Robot) -> tuple[int, float, float] | None:
     return None
 
 
-PENETRATION = {"mujoco": 0.1, "pybullet": 1e-2, "pinocchio": 1e-9, "proxy": 1e-9}
+PENETRATION = {"mujoco": 0.1, "pybullet": 5e-2, "pinocchio": 1e-9, "proxy": 1e-9}
 """How far past its limit a hard-pushed joint may go, rad or m: MuJoCo's soft limit yields (measured
 0.057 rad on the Panda's joint 4, 0.067 m on the cart-pole's slider), PyBullet's ERP-corrected one
-less (5e-3, 8e-3), the Pinocchio backend's rigid one not at all (it lands on the limit exactly)."""
+less (5e-3, 8e-3 there), the Pinocchio backend's rigid one not at all (it lands on the limit exactly).
+PyBullet's limit exists only while the joint is at or past it: a joint that ERP pushed back a hair
+inside gets one step without it, and a saturated torque carries it h^2 tau M^-1 past: on the Go1's
+light legs 0.027 rad (hip) to 0.043 rad (calf), recurring every few control steps."""
 
 
 @pytest.mark.parametrize("backend", list(PENETRATION))
@@ -143,7 +146,7 @@ def test_every_backend_holds_a_joint_pushed_into_its_limit(name, backend):
         command = np.zeros(len(idx))
         command[list(idx).index(joint)] = side * 2.0 / 3.0 * robot.torque_limit[list(idx).index(joint)]
     sim = make_simulator(backend, robot, 1)
-    sim.reset(JointState(q0[None], np.zeros((1, robot.n_joints))))
+    sim.reset(state_of(robot, q0[None], np.zeros((1, robot.n_joints))))  # a legged robot lands on its feet
     depth, last = [], None
     for _ in range(round(1.0 / robot.control_dt_s)):
         sim.step(command[None])

@@ -14,14 +14,15 @@ import pytest
 import robots
 from pipeline.sim import mujoco_backend
 from pipeline.sim.parity import format_table, run_parity
-from tests.support import ROBOT_NAMES
+from tests.support import FIXED_BASE_ROBOTS, ROBOT_NAMES
 
 
 def _failures(rows):
     return [f"{r.condition} {r.check} {r.pair}: {r.error:.3g} > {r.tolerance:g} {r.note}" for r in rows if not r.passed]
 
 
-@pytest.mark.parametrize("name", ROBOT_NAMES)
+# Legged robots prove their interface with the contact conformance suite (tests/sim/test_conformance.py).
+@pytest.mark.parametrize("name", FIXED_BASE_ROBOTS)
 def test_parity_passes_for_every_registered_robot(name):
     robot = robots.load(name)
     rows = run_parity(robot, samples=16)

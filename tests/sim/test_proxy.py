@@ -13,6 +13,7 @@ from pipeline.tasks import make_task
 from randomization import ParamBatch, ParamError
 from randomization.distributions import resolve
 from randomization.profiles import PROFILES, RealityProfile, make_profile
+from tests.support import FIXED_BASE_ROBOTS
 
 NOMINAL = PROFILES["nominal"]
 
@@ -22,7 +23,8 @@ def _proxy(robot, world, n=1):
     return make_simulator("proxy", robot, n, world)
 
 
-@pytest.mark.parametrize("name", robots.available())
+# Legged robots: contact models differ by design; the conformance suite compares them.
+@pytest.mark.parametrize("name", FIXED_BASE_ROBOTS)
 def test_nominal_profile_reproduces_mujoco(name):
     robot = robots.load(name)
     start = JointState(np.array([robot.default_pose]) + 0.05, np.full((1, robot.n_joints), 0.1))

@@ -13,7 +13,7 @@ from pipeline.sim.pinocchio_backend import PinocchioSimulator
 from pipeline.sim.reference import RigidBodyReference
 from randomization import ParamBatch, PhysicsParams
 from randomization.profiles import PROFILES
-from tests.support import ROBOT_NAMES
+from tests.support import FIXED_BASE_ROBOTS
 
 CONDITIONS = ("nominal", "perturbed")
 
@@ -54,7 +54,7 @@ def _check_round_trip(robot: robots.Robot, params: PhysicsParams) -> None:
 
 
 @pytest.mark.parametrize("condition", CONDITIONS)
-@pytest.mark.parametrize("name", ROBOT_NAMES)
+@pytest.mark.parametrize("name", FIXED_BASE_ROBOTS)  # the joint-space reference is fixed-base
 def test_reference_inverse_dynamics_round_trips_through_the_simulator(name, condition):
     robot = robots.load(name)
     _check_round_trip(robot, _params(robot, condition))
@@ -67,7 +67,7 @@ def test_reference_round_trips_on_a_branched_robot_with_a_continuous_joint(tree_
 
 
 @pytest.mark.parametrize("condition", CONDITIONS)
-@pytest.mark.parametrize("name", ROBOT_NAMES)
+@pytest.mark.parametrize("name", FIXED_BASE_ROBOTS)  # the joint-space reference is fixed-base
 def test_reference_and_simulator_build_the_same_model(name, condition):
     """One model builder: the reference's torques and inertia are the simulator's, bit for bit."""
     robot = robots.load(name)
@@ -84,7 +84,7 @@ def test_reference_and_simulator_build_the_same_model(name, condition):
     np.testing.assert_array_equal(ref.joint_damping, sim.params.joint_damping(robot)[1])
 
 
-@pytest.mark.parametrize("name", ROBOT_NAMES)
+@pytest.mark.parametrize("name", FIXED_BASE_ROBOTS)  # the joint-space reference is fixed-base
 def test_gravity_torque_holds_the_robot_at_rest(name):
     robot = robots.load(name)
     ref = RigidBodyReference(robot, perturbed_params(robot))

@@ -26,7 +26,7 @@ from pipeline.tasks import TASKS, make_task
 from pipeline.train.rsl_rl_adapter import RslRlVecEnv, runner_config
 from randomization import ParamError
 from randomization.distributions import PRESETS, DomainRandomization, resolve
-from tests.support import CONFIGS, ROBOT_NAMES, tiny
+from tests.support import CONFIGS, FIXED_BASE_ROBOTS, tiny
 
 
 def _runner(config):
@@ -41,7 +41,8 @@ def _runner(config):
     return venv, runner
 
 
-@pytest.mark.parametrize("name", ROBOT_NAMES)
+# The legged robots' task (quadruped velocity tracking) is a later issue's; these are the robots with one.
+@pytest.mark.parametrize("name", FIXED_BASE_ROBOTS)
 def test_adapter_meets_the_rsl_rl_contract(name):
     config = tiny(name)
     venv, runner = _runner(config)
@@ -223,7 +224,7 @@ def test_acrobot_tip_height_matches_forward_kinematics():
 
 
 def test_every_task_has_a_config():
-    for name in ROBOT_NAMES:
+    for name in FIXED_BASE_ROBOTS:
         config = load_config(CONFIGS / f"{name}.toml")
         assert config.experiment.task in TASKS
 
