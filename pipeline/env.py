@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.sim import JointState, Simulator
-from pipeline.sim.base import actuator_demand
+from pipeline.sim.base import BaseState, actuator_demand
 from pipeline.tasks import StepContext, Task
 from randomization import PARAM_FIELDS, DomainRandomization, ParamBatch
 from randomization.profiles import LoopTerms
@@ -41,6 +41,17 @@ class StepResult:
     """Statistics of the episodes that ended this step: return, length, success, diverged."""
     joint_pos: np.ndarray
     """(N, J) canonical joint positions this step reached, before finished envs were reset."""
+
+
+def _finite_base(base: BaseState | None) -> BaseState | None:
+    """A floating base with its non-finite numbers zeroed (a diverged episode's, for the task functions)."""
+    if base is None:
+        return None
+    clean = [
+        np.nan_to_num(getattr(base, f), posinf=0.0, neginf=0.0)
+        for f in ("pos_w", "quat_wxyz", "lin_vel_w", "ang_vel_b")
+    ]
+    return BaseState(*clean)
 
 
 class TaskEnv:
@@ -219,14 +230,17 @@ class TaskEnv:
         self.saturated = self._saturated(command)
         self.sim.step(command, self._substeps())
         self.state = self.sim.state()
-        diverged = ~np.all(np.isfinite(self.state.joint_pos), axis=1) | ~np.all(
-            np.abs(self.state.joint_vel) < MAX_JOINT_SPEED, axis=1
+        diverged = (
+            ~np.all(np.isfinite(self.state.joint_pos), axis=1)
+            | ~np.all(np.abs(self.state.joint_vel) < MAX_JOINT_SPEED, axis=1)
+            | self.sim.untrusted()
         )
         if diverged.any():
             # Keep the numbers finite for the task functions; the episode ends below.
             self.state = JointState(
                 np.nan_to_num(self.state.joint_pos, posinf=0.0, neginf=0.0) * ~diverged[:, None],
                 np.nan_to_num(self.state.joint_vel, posinf=0.0, neginf=0.0) * ~diverged[:, None],
+                _finite_base(self.state.base),
             )
         self.last_action = action
         ctx = self._ctx()

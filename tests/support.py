@@ -4,6 +4,7 @@ strings, the registered robot names, the repository's paths and a tiny training 
 from __future__ import annotations
 
 import dataclasses
+import sys
 import textwrap
 from pathlib import Path
 
@@ -21,6 +22,18 @@ FIXED_BASE_ROBOTS = tuple(n for n in ROBOT_NAMES if not robots.load(n).floating_
 """The registered robots bolted to the world: parity's and the fixed-base tasks' domain."""
 LEGGED_ROBOTS = tuple(n for n in ROBOT_NAMES if robots.load(n).floating_base)
 """The registered floating-base robots with feet: the contact conformance suite's domain."""
+
+
+def _example_robot_data() -> Path:
+    for site in map(Path, sys.path):
+        candidate = site / "cmeel.prefix" / "share" / "example-robot-data" / "robots"
+        if candidate.is_dir():
+            return candidate
+    return Path("example-robot-data-is-not-installed")
+
+
+ERD = _example_robot_data()
+"""example-robot-data 6.0.0's robots, installed as a dependency (third-party URDFs a new user brings)."""
 
 AIRBORNE_HEIGHT_M = 1.0
 """Where ``state_of`` puts a floating base: high enough that no foot reaches the ground within the

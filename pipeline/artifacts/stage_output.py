@@ -12,7 +12,18 @@ import time
 from importlib import metadata
 from pathlib import Path
 
-PACKAGES = ("torch", "rsl-rl-lib", "tensordict", "mujoco", "pybullet", "pin", "numpy", "pandas", "rerun-sdk", "onnxruntime")
+PACKAGES = (
+    "torch",
+    "rsl-rl-lib",
+    "tensordict",
+    "mujoco",
+    "pybullet",
+    "pin",
+    "numpy",
+    "pandas",
+    "rerun-sdk",
+    "onnxruntime",
+)
 
 
 class StageError(RuntimeError):

@@ -156,6 +156,12 @@ class Simulator(ABC):
         empty = np.zeros((self.num_envs, 0))
         return FootContacts(empty, empty.astype(bool))
 
+    def untrusted(self) -> np.ndarray:
+        """(N,) True where the physics since the environment's last reset cannot be trusted although
+        the state is finite (a contact solve that did not converge); the task environment ends such an
+        episode as diverged. Backends without such a failure mode report none."""
+        return np.zeros(self.num_envs, dtype=bool)
+
     def set_ground_slope(self, slope_rad: np.ndarray) -> None:
         """Tilt the ground of each environment (N,) rad about the world y axis, downhill towards +x;
         realised as gravity g (sin a, 0, -cos a) in the plane's frame (see the module docstring).

@@ -5,8 +5,9 @@ and ground contact, where engines genuinely differ. Each check is a row: the mea
 engine (or per pair), its tolerance and why that tolerance. A cross-engine check on which the engines
 disagree beyond it is *not* loosened: when the disagreement has a known physical cause (``CAUSES``)
 the row says ``disagree`` with that cause -- it is the sim-to-sim contact gap this project exists to
-show -- and otherwise ``FAIL``. Per-engine physics checks (force balance, drift, friction onset, the
-joint limit) never turn into ``disagree``: failing one is a bug in that backend.
+show -- and otherwise ``FAIL``. Per-engine checks fail outright, except where an engine's contact
+model itself departs from the ideal law the check states (``ENGINE_CAUSES``: MuJoCo's soft friction
+near the friction angle); force balance, drift and the joint limit have no such excuse.
 
 Checks (``run_conformance``):
 1. free fall: base and joint accelerations at random airborne states and joint torques, no contact;
@@ -75,6 +76,15 @@ CAUSES: dict[str, str] = {
     ),
 }
 """Known physical causes of a cross-engine disagreement, by check."""
+ENGINE_CAUSES: dict[tuple[str, str], str] = {
+    ("friction hold -2%", "mujoco"): (
+        "MuJoCo's contacts are soft: the feet share the load by how far each sinks, not as the rigid "
+        "statics of the feedforward assume, and its friction is a soft constraint that creeps near the "
+        "cone's edge (impratio 100 slows it, mjcf.py); at 98 % of the friction angle a lightly loaded "
+        "foot passes its cone (measured on the A1 in its zero pose: 11 mm in 1.25 s; the rigid engines hold)"
+    ),
+}
+"""Known departures of one engine's contact model from a per-engine check's ideal law, by (check, engine)."""
 
 
 @dataclass(frozen=True)
@@ -89,7 +99,7 @@ class ConformanceRow:
     """Why this tolerance."""
     cross_engine: bool = False
     cause: str = ""
-    """A known physical cause, printed when a cross-engine row is beyond its tolerance."""
+    """A known physical cause (``CAUSES``, ``ENGINE_CAUSES``), printed when the row is beyond its tolerance."""
     detail: str = ""
     """The values compared, in words (a cross-engine row's per-engine values)."""
 
@@ -101,7 +111,7 @@ class ConformanceRow:
     def status(self) -> str:
         if self.within:
             return "pass"
-        return "disagree" if self.cross_engine and self.cause else "FAIL"
+        return "disagree" if self.cause else "FAIL"
 
 
 @dataclass
@@ -276,6 +286,7 @@ def friction_rows(robot: Robot, backends: tuple[str, ...]) -> list[ConformanceRo
                 HOLD_TRAVEL_M,
                 "m",
                 f"below atan(mu = {FRICTION_MU}) Coulomb friction holds",
+                cause=ENGINE_CAUSES.get(("friction hold -2%", b), ""),
             )
         )
         # Expressed as a shortfall so that "within tolerance" reads the same way: 0 when it slid far enough.

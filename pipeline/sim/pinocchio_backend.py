@@ -526,6 +526,12 @@ class PinocchioSimulator(Simulator):
                 out[i] = a[self._v_idx]
         return out
 
+    def untrusted(self) -> np.ndarray:
+        """Environments with an unconverged constraint solve (or a non-finite state) since their reset."""
+        if not self.robot.floating_base:
+            return super().untrusted()
+        return self.unconverged_steps > 0
+
     def foot_contacts(self) -> FootContacts:
         """Per foot: the ground's normal impulse / dt at the last physics step (N), in contact where
         it is positive; zeros after a reset."""

@@ -5,7 +5,6 @@ from __future__ import annotations
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,11 +15,7 @@ from robots import RobotError
 from robots.legged import legged_from_urdf, srdf_pose
 from robots.model import build_robot
 from robots.urdf import load_urdf, parse_urdf
-from tests.support import LEGGED_ROBOTS, rod
-
-ERD = Path(sys.prefix) / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / "site-packages"
-ERD = ERD / "cmeel.prefix" / "share" / "example-robot-data" / "robots"
-"""example-robot-data 6.0.0, installed as a dependency."""
+from tests.support import ERD, LEGGED_ROBOTS, rod
 
 LEG = '<joint name="{j}" type="revolute"><parent link="{p}"/><child link="{c}"/><origin xyz="{x} 0 -0.1"/><axis xyz="0 1 0"/><limit lower="-2" upper="2" effort="10" velocity="10"/></joint>'
 SPHERE = '<collision><geometry><sphere radius="0.02"/></geometry></collision>'

@@ -12,7 +12,7 @@ import pytest
 import robots
 from pipeline.sim import conformance
 from pipeline.sim.conformance import ConformanceRow, format_table, run_conformance
-from tests.support import LEGGED_ROBOTS
+from tests.support import ERD, LEGGED_ROBOTS
 
 
 @pytest.fixture(scope="module", params=LEGGED_ROBOTS)
@@ -34,9 +34,12 @@ def test_every_check_passes_or_states_its_physical_cause(rows):
     assert engines == {"mujoco", "pybullet", "pinocchio"}
 
 
-def test_a_disagreement_is_only_ever_cross_engine_and_caused():
-    own = ConformanceRow("standing load", "mujoco", 0.5, 0.01, "relative", "why", cause="some cause")
-    assert own.status == "FAIL"  # a per-engine check never turns into "disagree"
+def test_a_disagreement_needs_a_stated_cause_and_force_balance_never_has_one():
+    own = ConformanceRow("standing load", "mujoco", 0.5, 0.01, "relative", "why")
+    assert own.status == "FAIL"
+    excused = {check for check, _ in conformance.ENGINE_CAUSES}
+    assert excused.isdisjoint({"standing load", "standing drift"}) and not any("limit" in c for c in excused)
+    assert not any(key in conformance.CAUSES for key in ("standing load", "standing drift"))
     cross = ConformanceRow("drop height", "a vs b", 0.02, 0.01, "m", "why", cross_engine=True, cause="soft contact")
     assert cross.status == "disagree"
     unexplained = ConformanceRow("drop height", "a vs b", 0.02, 0.01, "m", "why", cross_engine=True)
@@ -78,3 +81,16 @@ def test_the_command_writes_json_and_exits_0(tmp_path):
 def test_a_fixed_base_robot_is_sent_to_parity():
     with pytest.raises(robots.RobotError, match="parity"):
         run_conformance(robots.load("panda"))
+
+
+@pytest.mark.skipif(not (ERD / "a1_description").is_dir(), reason="example-robot-data is not installed")
+@pytest.mark.parametrize("srdf", [True, False])
+def test_another_quadruped_passes_as_a_new_user_would_run_it(srdf):
+    """The Unitree A1 from example-robot-data, with nothing written for it: its URDF (feet found by
+    their spheres), and its SRDF's stand pose or none (the zero pose kept off the limits)."""
+    command = [sys.executable, "-m", "pipeline", "conformance", "--urdf", str(ERD / "a1_description/urdf/a1.urdf")]
+    if srdf:
+        command += ["--srdf", str(ERD / "a1_description/srdf/a1.srdf")]
+    result = subprocess.run(command, capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "conformance passed" in result.stdout and "FAIL" not in result.stdout

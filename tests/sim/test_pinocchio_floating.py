@@ -145,3 +145,13 @@ def test_fixed_base_robots_have_no_ground():
     with pytest.raises(Exception, match="no ground"):
         sim.set_ground_slope(np.zeros(1))
     assert PhysicsParams().foot_friction_scale == {}
+
+
+def test_an_unconverged_solve_makes_the_episode_untrusted():
+    sim = PinocchioSimulator(GO1, 2, contact_max_iterations=1)
+    assert not sim.untrusted().any()
+    sim.reset(stand_start(GO1, 2, height_offset_m=0.05))
+    for _ in range(round(0.5 / GO1.control_dt_s)):
+        sim.step(np.tile(stand_targets(GO1), (2, 1)))
+    assert sim.untrusted().all()
+    assert not make_simulator("mujoco", GO1, 2).untrusted().any()
