@@ -131,6 +131,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             for t, v in targets.items()
         )
         print(f"level {level}: {gaps}")
+    for variant, entry in summary.get("memory", {}).items():
+        for target, m in entry["targets"].items():
+            versus = ""
+            if m.get("score_difference") is not None:
+                d = m["score_difference"]
+                versus = f", vs {m['versus']} {d['value']:+.3f}{_ci(d, '+.3f')}"
+            print(
+                f"memory {variant}: {target} score {m['score']['value']:.3f}{_ci(m['score'], '.3f')}{versus}"
+                f" ({m['policies']} policies)"
+            )
     for target, c in summary["correlation"].items():
         print(
             f"{target:<18} SRCC {c['spearman']:+.2f}{_ci(c.get('spearman_ci'), '+.2f')}  "

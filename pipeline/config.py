@@ -105,6 +105,19 @@ class SweepConfig:
     """Episodes per robustness-sweep point per cell, for the report's per-level curves (0: none)."""
     targets: list = field(default_factory=list)
     """Evaluation targets (empty: all)."""
+    memory: list = field(default_factory=list)
+    """Policy memory variants (``[policy] memory`` spellings: "none", "history-K", "gru", "lstm"),
+    crossed with the levels and seeds: each cell trains with its variant as ``policy.memory``, and
+    the summary compares the variants per target, paired on seeds and episodes. Empty (the key
+    absent): no memory axis; every cell uses ``[policy] memory``, and cells are named as before."""
+
+    def to_dict(self) -> dict:
+        """The section as data; ``memory`` only when the sweep has a memory axis, so a config without
+        one is stored exactly as before the axis existed."""
+        data = dataclasses.asdict(self)
+        if not self.memory:
+            del data["memory"]
+        return data
 
 
 @dataclass(frozen=True)
@@ -124,6 +137,7 @@ class Config:
         """The resolved config as data; ``randomization`` is ``{field: [low, high]}`` for every field."""
         data = dataclasses.asdict(self)
         data["randomization"] = self.randomization.to_dict()
+        data["sweep"] = self.sweep.to_dict()
         return data
 
 
@@ -275,11 +289,25 @@ def _validate_sweep(sweep: SweepConfig, base: DomainRandomization) -> None:
         raise ConfigError("sweep.iterations and sweep.robustness_episodes must be >= 0 and sweep.episodes >= 1")
 
 
+def sweep_memory(config: Config) -> list[str]:
+    """The sweep's memory variants (``[sweep] memory``), each checked as ``policy.memory`` would be
+    (with ``[policy]``'s recurrent sizes); ConfigError names a bad or repeated one. Empty: no axis."""
+    variants = config.sweep.memory
+    if not isinstance(variants, list):
+        raise ConfigError(f"sweep.memory: expected a list, got {variants!r}")
+    for variant in variants:
+        policy_memory(dataclasses.replace(config.policy, memory=variant), "sweep.memory")
+    if len(set(variants)) != len(variants):
+        raise ConfigError(f"sweep.memory: variants must not repeat, got {variants!r}")
+    return list(variants)
+
+
 def validate(config: Config) -> Config:
     """Check what the types cannot say (known task and robot, ranges, sweep levels); returns config."""
     _validate_experiment(config.experiment)
     _validate_numbers(config)
     _validate_sweep(config.sweep, config.randomization)
+    sweep_memory(config)
     return config
 
 

@@ -50,8 +50,11 @@ def _gates(inputs: list[ReportInput], baselines_dir: Path | None) -> tuple[dict[
     return gates, paths
 
 
-def _figures(loaded: list[ReportInput], evaluations: list[Evaluation], traced: Evaluation | None) -> dict:
-    """The report's figures by section; a section without data has none."""
+def _figures(
+    loaded: list[ReportInput], evaluations: list[Evaluation], traced: Evaluation | None, memory: list[dict]
+) -> dict:
+    """The report's figures by section; a section without data has none. ``memory``: the memory
+    tables (:func:`reports.tables.memory_tables`), whose first sweep gets the memory figure."""
     rows, domains, values = tables.gap_matrix(loaded)
     figs = {"gaps": figures.gap_heatmap(rows, domains, values, "policy / DR level")}
     sweep = next((i for i in loaded if i.kind == "sweep"), None)
@@ -60,6 +63,8 @@ def _figures(loaded: list[ReportInput], evaluations: list[Evaluation], traced: E
         "training": figures.training(evaluations),
         "correlation": figures.correlation(sweep) if sweep else None,
     }
+    if memory:
+        optional["memory"] = figures.memory(memory[0])
     if traced is not None:
         optional["trajectories"] = figures.trajectories(traced, TRAJECTORY_EPISODE)
     figs.update({k: v for k, v in optional.items() if v is not None})
@@ -85,7 +90,8 @@ def _page(inputs: list[Path], loaded: list[ReportInput], traced: Evaluation | No
     evaluations = [e for i in loaded for e in i.evaluations]
     parity, parity_path = tables.parity_rows(evaluations)
     episodes = tables.episode_records(evaluations)
-    figs = _figures(loaded, evaluations, traced)
+    memory = tables.memory_tables(loaded)
+    figs = _figures(loaded, evaluations, traced, memory)
     return render(
         "index.html.j2",
         title=", ".join(dict.fromkeys(i.name for i in loaded)),
@@ -105,7 +111,8 @@ def _page(inputs: list[Path], loaded: list[ReportInput], traced: Evaluation | No
         trajectory_episode=TRAJECTORY_EPISODE,
         trajectory_policy=traced.label if traced else "",
         episodes=episodes,
-        episode_columns=tables.EPISODE_COLUMNS,
+        episode_columns=tables.episode_columns(evaluations),
+        memory_sweeps=memory,
         episode_domains=sorted({r["domain"] for r in episodes}),
         provenance=tables.provenance(evaluations),
         **context,

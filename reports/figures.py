@@ -54,11 +54,18 @@ def gap_heatmap(rows: list[str], domains: list[str], values: np.ndarray, row_tit
     return fig
 
 
+def _group(e: Evaluation) -> str:
+    if e.memory:
+        return f"memory {e.memory}, DR level {e.level}"
+    return f"DR level {e.level}" if e.level else e.label
+
+
 def _groups(evaluations: list[Evaluation]) -> dict[str, list[Evaluation]]:
-    """Curves are drawn per DR level of a sweep (seeds averaged), per policy otherwise."""
+    """Curves are drawn per DR level of a sweep (seeds averaged; with a memory axis, per variant
+    and level), per policy otherwise."""
     groups: dict[str, list[Evaluation]] = {}
     for e in evaluations:
-        groups.setdefault(f"DR level {e.level}" if e.level else e.label, []).append(e)
+        groups.setdefault(_group(e), []).append(e)
     return groups
 
 
@@ -294,7 +301,7 @@ def correlation(report_input: ReportInput) -> go.Figure | None:
     nrows = math.ceil(len(targets) / cols)
     titles = [_correlation_title(t, c) for t, c in correlations.items()]
     fig = make_subplots(rows=nrows, cols=cols, subplot_titles=titles, vertical_spacing=0.2)
-    levels = {e.label: e.level for e in report_input.evaluations}
+    levels = {e.label: _group(e) for e in report_input.evaluations}  # a DR level (and memory variant)
     level_color = {level: _color(i) for i, level in enumerate(dict.fromkeys(levels.values()))}
     for k, c in enumerate(correlations.values()):
         policies = list(c.source_scores)
@@ -330,6 +337,60 @@ def correlation(report_input: ReportInput) -> go.Figure | None:
     fig.update_xaxes(title_text="source score")
     fig.update_yaxes(title_text="target score", col=1)
     fig.update_layout(**{**LAYOUT, "margin": {**LAYOUT["margin"], "t": 70}}, height=350 * nrows + 80)
+    return fig
+
+
+def _error_bars(estimates: list[dict]) -> dict:
+    """Plotly error bars of 95 % CIs around their values (none where a bound is NaN: one seed)."""
+    plus, minus = [], []
+    for e in estimates:
+        finite = math.isfinite(e["ci_low"]) and math.isfinite(e["ci_high"])
+        plus.append(e["ci_high"] - e["value"] if finite else None)
+        minus.append(e["value"] - e["ci_low"] if finite else None)
+    return {"type": "data", "symmetric": False, "array": plus, "arrayminus": minus, "thickness": 1.5}
+
+
+def memory(table: dict) -> go.Figure | None:
+    """One sweep's memory variants (:func:`reports.tables.memory_tables`): per target, the mean
+    target score of each variant with its 95 % CI, over every DR level and, with several levels,
+    at each level (one series per level)."""
+    targets = {t: rows for t, rows in table["targets"].items() if rows}
+    if not targets:
+        return None
+    cols = min(3, len(targets))
+    nrows = math.ceil(len(targets) / cols)
+    fig = make_subplots(rows=nrows, cols=cols, subplot_titles=[esc(t) for t in targets], vertical_spacing=0.2)
+    series = ["", *table["levels"]] if len(table["levels"]) > 1 else [""]
+    for k, rows in enumerate(targets.values()):
+        row, col = k // cols + 1, k % cols + 1
+        for s, level in enumerate(series):
+            picked = [r for r in rows if r.level == level]
+            if not picked:
+                continue
+            name = "every DR level" if level == "" else f"DR level {level}"
+            fig.add_trace(
+                go.Scatter(
+                    x=[esc(r.memory) for r in picked],
+                    y=[r.score["value"] for r in picked],
+                    error_y=_error_bars([r.score for r in picked]),
+                    mode="markers",
+                    marker={
+                        "size": 11 if level == "" else 8,
+                        "color": _color(s),
+                        "symbol": "diamond" if level == "" else "circle",
+                    },
+                    name=esc(name),
+                    legendgroup=esc(name),
+                    showlegend=k == 0,
+                    customdata=[r.policies for r in picked],
+                    hovertemplate=f"{esc(name)}<br>memory %{{x}}: target score %{{y:.3f}} (%{{customdata}} policies)<extra></extra>",
+                ),
+                row=row,
+                col=col,
+            )
+    fig.update_xaxes(title_text="policy memory", type="category")
+    fig.update_yaxes(title_text="target score", col=1)
+    fig.update_layout(**LAYOUT, height=350 * nrows + 80, scattermode="group")
     return fig
 
 

@@ -1,7 +1,8 @@
 """What a report is built from: evaluate and sweep output folders, read through :mod:`pipeline.artifacts`.
 
 An evaluate folder gives one :class:`Evaluation`; a sweep folder gives one per finished cell (its
-``cells/<level>-seed<seed>/eval``), with the sweep's own summary for the per-level gaps and the
+``cells/<level>-seed<seed>/eval``, or ``cells/<memory>-<level>-seed<seed>/eval`` with a memory
+axis), with the sweep's own summary for the per-level gaps, the memory variants' comparison and the
 correlations. Optional files (trajectories, parity, training logs) may be missing in outputs of
 older versions; the report then says so in the section instead of failing. A file that is there
 but malformed is an :class:`~pipeline.artifacts.ArtifactError` naming the file and the field.
@@ -56,6 +57,8 @@ class Evaluation:
     train_log: pd.DataFrame | None = None
     parity: ParityRecord | None = None
     trajectories: pd.DataFrame | None = None
+    memory: str = ""
+    """The policy memory variant of its sweep cell ('' outside a sweep with a memory axis)."""
 
 
 @dataclass(frozen=True)
@@ -78,7 +81,9 @@ def _policy_dir(eval_dir: Path, summary: EvaluationSummary) -> Path | None:
     return None
 
 
-def load_evaluation(eval_dir: Path, label: str | None = None, level: str = "", seed: int | None = None) -> Evaluation:
+def load_evaluation(
+    eval_dir: Path, label: str | None = None, level: str = "", seed: int | None = None, memory: str = ""
+) -> Evaluation:
     eval_dir = Path(eval_dir)
     summary = read_evaluation_summary(eval_dir)
     policy_dir = _policy_dir(eval_dir, summary)
@@ -96,6 +101,7 @@ def load_evaluation(eval_dir: Path, label: str | None = None, level: str = "", s
         train_log=read_train_log(policy_dir, required=False) if policy_dir else None,
         parity=read_parity(eval_dir, required=False),
         trajectories=read_trajectories(eval_dir, required=False),
+        memory=memory,
     )
 
 
@@ -106,7 +112,7 @@ def _load_sweep(path: Path, summary: SweepSummary) -> ReportInput:
             failed.append(cell)
             continue
         cell_dir = path / "cells" / cell.cell
-        evaluations.append(load_evaluation(cell_dir / "eval", cell.cell, str(cell.level), cell.seed))
+        evaluations.append(load_evaluation(cell_dir / "eval", cell.cell, str(cell.level), cell.seed, cell.memory or ""))
     if not evaluations:
         raise ReportError(f"{path}: the sweep has no finished cell to report")
     return ReportInput("sweep", path, summary.experiment or path.name, summary, evaluations, failed)

@@ -1,4 +1,5 @@
-"""The numbers a report shows, as plain rows: headline, gap matrix, parity, episodes, provenance."""
+"""The numbers a report shows, as plain rows: headline, gap matrix, memory variants, parity,
+episodes, provenance."""
 
 from __future__ import annotations
 
@@ -39,6 +40,24 @@ EPISODE_COLUMNS = (  # the report's episode table (the columns of episodes.parqu
 )
 
 
+MEMORY_COLUMN = "memory"
+"""The episode table's extra column when a sweep input has a memory axis (after ``level``)."""
+
+
+def episode_columns(evaluations: list[Evaluation]) -> tuple[str, ...]:
+    """The report's episode table columns: :data:`EPISODE_COLUMNS`, with the memory variant after
+    the DR level when some evaluation is a cell of a sweep with a memory axis."""
+    if not any(e.memory for e in evaluations):
+        return EPISODE_COLUMNS
+    at = EPISODE_COLUMNS.index("level") + 1
+    return (*EPISODE_COLUMNS[:at], MEMORY_COLUMN, *EPISODE_COLUMNS[at:])
+
+
+def memory_scope(memory: str, level: str) -> str:
+    """The name of one memory variant at one DR level in the headline and the gap matrix."""
+    return f"memory {memory}, DR level {level}"
+
+
 def verdict(gap: dict) -> str:
     """The headline's verdict on a gap; 'unknown' when there is no interval to judge it by (a DR
     level with one seed) unless the gap alone already fails."""
@@ -56,7 +75,8 @@ def verdict(gap: dict) -> str:
 @dataclass(frozen=True)
 class HeadlineRow:
     scope: str
-    """The policy (evaluate) or the DR level (sweep)."""
+    """The policy (evaluate), the DR level (sweep) or a memory variant at a DR level (sweep with a
+    memory axis: :func:`memory_scope`)."""
     target: str
     gap: dict
     target_success: dict
@@ -104,6 +124,8 @@ def headline(inputs: list[ReportInput], gates: dict[str, GateResult]) -> list[He
     for report_input in inputs:
         if report_input.kind == "evaluate":
             rows += _evaluation_rows(report_input, gates.get(report_input.name))
+        elif report_input.summary.memory is not None:
+            rows += _memory_rows(report_input)
         else:
             for level, targets in report_input.summary.levels.items():
                 flag = _flag([e for e in report_input.evaluations if e.level == level])
@@ -117,6 +139,80 @@ def headline(inputs: list[ReportInput], gates: dict[str, GateResult]) -> list[He
     return rows
 
 
+def _memory_rows(report_input: ReportInput) -> list[HeadlineRow]:
+    """A sweep with a memory axis: per variant, DR level and target (a variant's cells only)."""
+    rows = []
+    for memory, variant in report_input.summary.memory.items():
+        for level, targets in variant.levels.items():
+            flag = _flag([e for e in report_input.evaluations if e.level == level and e.memory == memory])
+            for target, t in targets.items():
+                gap = t.gap.as_dict()
+                scope = memory_scope(memory, level)
+                rows.append(HeadlineRow(scope, target, gap, t.target_success.as_dict(), verdict(gap), "", flag=flag))
+    return rows
+
+
+@dataclass(frozen=True)
+class MemoryRow:
+    """One row of a memory table: a variant over every DR level (``level`` '') or at one level."""
+
+    memory: str
+    level: str
+    score: dict
+    gap: dict
+    score_difference: dict | None
+    """Target score minus the reference variant's, paired (None for the reference itself)."""
+    gap_difference: dict | None
+    policies: int
+    episodes: int
+    paired_policies: int | None
+    target_success: dict
+    train_s_per_iteration: float | None
+
+
+def _memory_row(memory: str, level: str, gap, train_s_per_iteration: float | None) -> MemoryRow:
+    return MemoryRow(
+        memory,
+        level,
+        gap.score.as_dict(),
+        gap.gap.as_dict(),
+        None if gap.score_difference is None else gap.score_difference.as_dict(),
+        None if gap.gap_difference is None else gap.gap_difference.as_dict(),
+        gap.policies,
+        gap.episodes,
+        gap.paired_policies,
+        gap.target_success.as_dict(),
+        train_s_per_iteration,
+    )
+
+
+def memory_tables(inputs: list[ReportInput]) -> list[dict]:
+    """Per sweep input with a memory axis: its name, reference variant, DR levels, and per target
+    the rows of its memory table (each variant over every level, then at each level)."""
+    out = []
+    for report_input in inputs:
+        summary = report_input.summary
+        if report_input.kind != "sweep" or summary.memory is None:
+            continue
+        levels = list(dict.fromkeys(level for v in summary.memory.values() for level in v.levels))
+        targets = list(dict.fromkeys(t for v in summary.memory.values() for t in v.targets))
+        tables = {}
+        for target in sorted(targets, key=_domain_order):
+            rows = []
+            for memory, variant in summary.memory.items():
+                if target in variant.targets:
+                    rows.append(_memory_row(memory, "", variant.targets[target], variant.train_s_per_iteration))
+                for level in levels:
+                    gap = variant.levels.get(level, {}).get(target)
+                    if gap is not None and len(levels) > 1:
+                        rows.append(_memory_row(memory, level, gap, None))
+            tables[target] = rows
+        out.append(
+            {"name": report_input.name, "reference": summary.memory_reference, "levels": levels, "targets": tables}
+        )
+    return out
+
+
 def omitted_sweeps(evaluations: list[Evaluation]) -> dict[str, str]:
     """Robustness sweeps the evaluate stage left out because they cannot act on the robot or task:
     parameter -> why, over every evaluation (the first reason given for a parameter)."""
@@ -128,10 +224,15 @@ def omitted_sweeps(evaluations: list[Evaluation]) -> dict[str, str]:
 
 
 def gap_matrix(inputs: list[ReportInput]) -> tuple[list[str], list[str], np.ndarray]:
-    """(rows, domains, gaps): DR levels of a sweep (gaps over its seeds) and evaluated policies, x domains."""
+    """(rows, domains, gaps): DR levels of a sweep (gaps over its seeds; with a memory axis, each
+    variant at each level) and evaluated policies, x domains."""
     gaps: dict[str, dict[str, float]] = {}
     for report_input in inputs:
-        if report_input.kind == "sweep":
+        if report_input.kind == "sweep" and report_input.summary.memory is not None:
+            for memory, variant in report_input.summary.memory.items():
+                for level, targets in variant.levels.items():
+                    gaps[memory_scope(memory, level)] = {d: t.gap.value for d, t in targets.items()}
+        elif report_input.kind == "sweep":
             for level, targets in report_input.summary.levels.items():
                 gaps[f"DR level {level}"] = {d: t.gap.value for d, t in targets.items()}
         else:
@@ -157,8 +258,10 @@ def parity_rows(evaluations: list[Evaluation]) -> tuple[dict | None, str]:
 
 
 def episode_records(evaluations: list[Evaluation]) -> list[dict]:
-    """Episodes of every policy in every target domain (robustness-sweep points are in their curves)."""
+    """Episodes of every policy in every target domain (robustness-sweep points are in their curves);
+    with the memory variant when the table has that column (:func:`episode_columns`)."""
     records = []
+    with_memory = MEMORY_COLUMN in episode_columns(evaluations)
     for evaluation in evaluations:
         table = evaluation.episodes
         if "parameter" in table:
@@ -180,6 +283,8 @@ def episode_records(evaluations: list[Evaluation]) -> list[dict]:
                     "action_smoothness": round(float(row["action_smoothness"]), 4),
                 }
             )
+            if with_memory:
+                records[-1][MEMORY_COLUMN] = evaluation.memory
     return records
 
 

@@ -16,6 +16,7 @@ from pipeline.artifacts.core import (
     ListOf,
     MappingOf,
     Nested,
+    Nullable,
     Record,
     key,
     read_record,
@@ -39,6 +40,9 @@ CELL_STATUSES = ("ok", "failed", "missing")
 SWEEP_EPISODE_COLUMNS = (*(c for c in EPISODE_COLUMNS if c != "seed"), "cell", "level", "seed")
 """Columns of a sweep's ``episodes.parquet``: every finished cell's episodes with the cell's name,
 its DR level (as text) and its training seed in ``seed`` (the evaluation seed is dropped)."""
+SWEEP_MEMORY_COLUMN = "memory"
+"""The extra column of a sweep with a memory axis (``[sweep] memory``): each cell's variant, after
+``level``. A sweep without the axis has none."""
 
 
 @record
@@ -48,11 +52,15 @@ class CellRecord(Record):
     ``missing`` (its name and status only)."""
 
     cell: str = key(STR)
-    """The cell's name, ``<level>-seed<seed>``."""
+    """The cell's name, ``<level>-seed<seed>``, or ``<memory>-<level>-seed<seed>`` in a sweep with a
+    memory axis."""
     level: str | float | None = key(STR_OR_NUMBER, optional=True)
     """The DR level: a preset name, or a scale on the config's ranges."""
     seed: int | None = key(INT, optional=True)
     """The training seed."""
+    memory: str | None = key(STR, optional=True)
+    """The policy memory variant the cell trained with (``policy.memory``); absent in a sweep
+    without a memory axis."""
     status: str = key(Choice(CELL_STATUSES))
     """ok, failed or missing."""
     train: TrainSummary | None = key(Nested(TrainSummary), optional=True)
@@ -113,6 +121,56 @@ class Correlation(Record):
 
 
 @record
+class MemoryGap(Record):
+    """One memory variant in one target, at one DR level or over every level of the sweep.
+
+    Every cell is evaluated on the same episodes, so the variant's policies (its cells: a DR level
+    and a seed) and the episodes are crossed random factors, as for :class:`LevelGap`: each interval
+    is the two-way random-effects t interval of :func:`pipeline.metrics.crossed_mean` (NaN bounds
+    with one policy). The comparison with the reference variant is paired twice over: cell against
+    the cell of the same DR level and seed, episode against the same episode."""
+
+    score: Estimate = key(ESTIMATE)
+    """Mean normalised score in the target over the variant's policies and episodes."""
+    gap: Estimate = key(ESTIMATE)
+    """Mean source minus target score over the same policies and episodes."""
+    policies: int = key(INT)
+    """Policies (cells) with paired episodes in the source and this target."""
+    episodes: int = key(INT)
+    """Episodes every one of those policies has in the source and this target."""
+    target_success: Estimate = key(ESTIMATE)
+    """Success rate in the target over every episode of the variant's cells, Wilson interval."""
+    versus: str | None = key(STR, optional=True)
+    """The reference variant the differences are taken against (absent for the reference itself)."""
+    score_difference: Estimate | None = key(ESTIMATE, optional=True)
+    """Target score of this variant minus the reference's, paired by (DR level, seed) and episode;
+    positive: memory raised the target score."""
+    gap_difference: Estimate | None = key(ESTIMATE, optional=True)
+    """Gap of this variant minus the reference's, paired as ``score_difference``; negative: memory
+    narrowed the gap."""
+    paired_policies: int | None = key(INT, optional=True)
+    """(DR level, seed) pairs that both variants finished, which the differences are taken over."""
+    paired_episodes: int | None = key(INT, optional=True)
+    """Episodes all of those cells of both variants have in the source and this target."""
+
+
+@record
+class MemoryVariant(Record):
+    """One policy memory variant of a sweep with a memory axis."""
+
+    targets: dict[str, MemoryGap] = key(MappingOf(Nested(MemoryGap)))
+    """Per target, over every DR level (the policies of every level, paired with the reference's
+    by level and seed)."""
+    levels: dict[str, dict[str, MemoryGap]] = key(MappingOf(MappingOf(Nested(MemoryGap))))
+    """Per DR level (as text), per target."""
+    cells: int = key(INT)
+    """The variant's finished cells."""
+    train_s_per_iteration: float | None = key(Nullable(NUMBER))
+    """Mean training wall time per PPO iteration over those cells (null: none finished); cells share
+    the machine with the sweep's other cells, so compare variants within one sweep."""
+
+
+@record
 class SweepSummary(Record):
     """``<sweep>/summary.json``."""
 
@@ -122,9 +180,15 @@ class SweepSummary(Record):
     cells: tuple[CellRecord, ...] = key(ListOf(Nested(CellRecord)))
     """Every cell of the grid, in grid order, without tracebacks."""
     levels: dict[str, dict[str, LevelGap]] = key(MappingOf(MappingOf(Nested(LevelGap))))
-    """Per DR level (as text), per target."""
+    """Per DR level (as text), per target. With a memory axis, over every variant's policies at the
+    level (each variant's own gaps are in ``memory``)."""
     correlation: dict[str, Correlation] = key(MappingOf(Nested(Correlation)))
     """Per target."""
+    memory_reference: str | None = key(STR, optional=True)
+    """With a memory axis: the variant the others are compared with ("none" when the sweep has it,
+    else the first listed)."""
+    memory: dict[str, MemoryVariant] | None = key(MappingOf(Nested(MemoryVariant)), optional=True)
+    """With a memory axis: per variant, in ``[sweep] memory`` order."""
 
 
 def read_cell(cell_dir: Path, required: bool = True) -> CellRecord | None:

@@ -24,8 +24,8 @@ by ERP, Pinocchio (and the proxy) a rigid, inelastic stop resolved within the st
 rollout compares them; ``forward_dynamics`` is meant for states inside the limits.
 
 Floating-base robots (``robot.floating_base``, the legged ones) carry a ``BaseState`` in their
-``JointState`` (conventions stated there) and touch one ground plane with their feet only (the
-sphere collisions of ``robot.feet``): one Coulomb coefficient per foot (``foot_friction_scale`` x
+``JointState`` (conventions stated there) and touch the ground -- a plane, or the tiles of
+``set_uneven_ground`` -- with their feet only (the sphere collisions of ``robot.feet``): one Coulomb coefficient per foot (``foot_friction_scale`` x
 ``robot.ground_friction``), no rolling or torsional friction, no restitution. Each engine keeps its own
 contact model -- MuJoCo's soft contacts, Bullet's LCP with ERP, the proxy's rigid NCP -- which is the
 sim-to-sim contact gap the conformance suite (``pipeline.sim.conformance``) measures. A tilted ground
@@ -40,6 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.sim.terrain import TileGround
 from randomization import PARAM_FIELDS, ParamBatch, ParamError
 from robots import Robot
 
@@ -161,6 +162,12 @@ class Simulator(ABC):
         the state is finite (a contact solve that did not converge); the task environment ends such an
         episode as diverged. Backends without such a failure mode report none."""
         return np.zeros(self.num_envs, dtype=bool)
+
+    def set_uneven_ground(self, ground: TileGround | None) -> None:
+        """Replace the flat ground of every environment by ``ground``'s tiles (a fixed terrain per
+        environment index, ``pipeline.sim.terrain``), or restore the plane with None. Call it before
+        ``reset``: a backend may rebuild its world."""
+        raise UnsupportedParamError(f"the {self.name} backend cannot model uneven ground")
 
     def set_ground_slope(self, slope_rad: np.ndarray) -> None:
         """Tilt the ground of each environment (N,) rad about the world y axis, downhill towards +x;

@@ -60,15 +60,73 @@ models are built exactly as before, contacts disabled):
   contacts in a non-persistent batch (its MjData serve many simulations), and re-running mj_forward to
   get them costs a Python loop and gives the forces at the new state, not the last step's; touch
   sensors need a site around each foot and sum every contact inside it.
+
+Uneven ground (``build_spec(robot, tiles)``, ``MujocoSimulator.set_uneven_ground``; floating-base robots
+only, the flat model above is untouched without it):
+
+- Geometry: one box geom per tile of ``terrain.TileGround`` (``TileField``), in the world body, covering
+  +-``TILE_FIELD_HALF_M`` = 2 m around the origin (16 x 16 = 256 tiles of 0.25 m): tile (i, j) spans
+  [i t, (i+1) t) x [j t, (j+1) t) as ``TileGround`` indexes it, and its top face is flat at that tile's
+  height h, normal +z, as the proxy's point model has it. The heights differ per environment: MuJoCo
+  compiles the boxes with their tops at z = 0 and ``mujoco_backend`` writes each environment's heights
+  into ``geom_pos`` (expanded per simulation; an hfield's data cannot be). The world body's
+  bounding-volume hierarchy (``bvh_aabb``), with which the midphase prunes, is compiled from the
+  compile-time positions; geom_pos is an input of mj_setConst, which recomputes it (mujoco 4.0.1; checked
+  against the compiler's construction, tests/sim/test_uneven_ground.py), so the backend runs the batch's
+  set_const after writing the heights -- with the compiled boxes, a foot above z = 0 never reaches a raised
+  tile and sinks until it overlaps the stale box (the standing test fails so).
+  Each box reaches ``TILE_DEPTH_M`` below the plane, so no foot passes through one.
+- Why +-2 m: every check that stands a legged robot on the ground (the conformance suite's stand and drop,
+  the tests' stands and pushes) keeps its base within centimetres of the origin, and a stance spans
+  +-0.25 m; a walking policy at 0.5 m/s stays on the field for about 3.5 s. Cost grows with the tile count
+  (kinematics and midphase every step, below), so the field is no larger than that. Beyond it lies the plane,
+  ``PLANE_DROP_M`` = 1 cm below the lowest height the ground can draw (z = -amplitude - 1 cm): a robot that
+  walks off steps down at most 2 amplitude + 1 cm, onto flat ground, and the box sides at the rim are walls
+  up to each tile's top -- there MuJoCo and the proxy (whose tiles never end) no longer stand on the same
+  terrain. The plane lies below every tile (not at -amplitude exactly) because a foot touching a tile and
+  the plane at once makes two contacts, each soft: a stiffer, split support that flat tiles do not have.
+- Contacts, feet only, by contype/conaffinity: tiles conaffinity 1 and contype 0, foot spheres contype 1
+  and conaffinity 0, every other geom 0/0: foot-tile contacts only (no tile-tile: same body and neither has
+  a contype; no foot-foot; no link-tile). The plane keeps its explicit pairs, unchanged. Friction: the foot
+  spheres have geom priority ``FOOT_PRIORITY`` above the tiles', and MuJoCo takes a contact's condim,
+  friction and solref/solimp from the higher-priority geom (no max-combination): condim 3, mu =
+  geom_friction[0] of the foot on both tangents, which ``mujoco_backend`` sets per foot and environment
+  exactly as pair_friction, and MuJoCo's default solref/solimp, the plane pairs' own. The alternative,
+  one explicit pair per (foot, tile), is the same physics (measured: bit-identical foot forces) at a cost
+  linear in the pairs, every one tested every step. Measured on the standing Go1, 64 environments, raw
+  mujoco.batch on one thread, CPU time (a shared 2-core machine; flat 7.7e4 physics steps/s), relative
+  to the flat plane: filtering 0.69 with 256 tiles (+-2 m), 0.50 with 1024 (+-4 m), 0.23 with 4096;
+  explicit pairs 0.55 with 256 tiles (1024 pairs), 0.26 with 1024 tiles (4096 pairs). The backend's
+  ``step`` on tiles: 0.70 x flat (1.04e5 against 1.49e5 physics steps/s on 2 threads, 5.4e4 against
+  7.7e4 on one). Per physics step, 256 tiles add about 3 us of kinematics (every tile's pose) and 4 us
+  of collision (the world body's midphase tree, sphere-box narrowphase) to the flat model's ~13 us; the
+  kinematics grows with the tile count (44 us at 4096), and expanding geom_pos costs nothing measurable
+  (the same rate with the heights shared or expanded, at 5 or 50 steps per call).
+- Edges: a foot sphere within its radius of a tile edge also meets the neighbouring box -- the side face
+  of a higher neighbour (a horizontal normal) or the rim of its own tile when its centre has passed over
+  a lower one. The proxy's point model knows neither: it stands every foot on the tile under the sphere's
+  centre. On coplanar tiles (amplitude 0) a sphere over an edge makes two contacts with the one surface,
+  two soft constraints sharing its load: measured, the Go1's front feet centred on an edge sink 1.17 mm
+  instead of the plane's 2.35 mm (their sensors, which sum both, read the same load). The stand start
+  puts every foot at least 3 cm from a tile edge (feet at x = 0.220 / -0.156 m, y = +-0.127 m; 0.25 m
+  tiles).
+- Foot sensors on tiles: each foot's sensor sums all its contacts with the world body (tiles and plane;
+  reduce="netforce"), world axes; the normal force reported is the z component, the plane's normal
+  (what the interface means; a side-face contact contributes only its friction's vertical part).
+- Amplitude 0 is the flat plane: sphere-box contacts on a tile's top have the sphere-plane contact's
+  depth, point and frame; measured on the standing Go1, base and joints within 2e-13 of the plane's after
+  2 s (round-off).
 """
 
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
+from pipeline.sim.terrain import TileGround
 from robots.model import Robot
 from robots.urdf import RobotError
 
@@ -91,9 +149,25 @@ IMPRATIO = 100.0
 """Frictional-to-normal impedance ratio of the elliptic cones (see the module docstring)."""
 _CONTACT_REDUCE_MAXFORCE = 2
 """mjCONREDUCE maxforce, sensor_intprm[1] of a contact sensor (no Python enum in mujoco 4.0.1)."""
+_CONTACT_REDUCE_NETFORCE = 3
+"""mjCONREDUCE netforce: the matched contacts' total force, world axes (engine_sensor.c)."""
+_WORLD = "world"
+TILE_FIELD_HALF_M = 2.0
+"""Half-width of the square of tiles around the origin, m (the module docstring says why)."""
+PLANE_DROP_M = 0.01
+"""With tiles, the plane lies this far below the lowest tile a ground can draw (z = -amplitude - this)."""
+TILE_DEPTH_M = 0.1
+"""Each tile box reaches at least this far below the plane (its half-height is amplitude + drop/2 +
+depth/2): never thin enough for a foot to pass through, and no gap under a tile at the field's rim."""
+MAX_TILES = 4096
+"""The most tiles a field may hold (a 64 x 64 grid): memory and compile time grow with the count."""
+FOOT_PRIORITY = 1
+"""Geom priority of the foot spheres on tiles (tiles: 0): their contacts take the foot's friction."""
 
 
-def build_spec(robot: Robot) -> mujoco.MjSpec:
+def build_spec(robot: Robot, tiles: TileField | None = None) -> mujoco.MjSpec:
+    """The robot's model: exactly as before with ``tiles`` None (the plane); a floating-base robot on
+    ``tiles``' boxes otherwise (see "Uneven ground" in the module docstring)."""
     root = ET.fromstring(robot.urdf.physics_urdf)
     ext = ET.SubElement(root, "mujoco")
     ET.SubElement(ext, "compiler", _COMPILER)
@@ -106,8 +180,12 @@ def build_spec(robot: Robot) -> mujoco.MjSpec:
     # Semi-implicit Euler with implicit joint damping (eulerdamp, MuJoCo's default): stable for
     # the stiff damping of light links in real URDFs; the Pinocchio proxy integrates the same way.
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    if tiles is not None and not robot.floating_base:
+        raise RobotError(f"{robot.name}: a robot fixed to the world stands on no ground to make uneven")
     if robot.floating_base:
         _add_floating_base(spec, robot)
+        if tiles is not None:
+            _add_tiles(spec, robot, tiles)
     else:
         # Fixed-base robots without a world to touch: contacts (self-collision included) are off in
         # every backend, so geometry carries no physics.
@@ -154,17 +232,29 @@ def build_spec(robot: Robot) -> mujoco.MjSpec:
         act.forcerange = [-limit, limit]
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
     for foot in robot.feet:
-        sensor = spec.add_sensor(
-            name=foot_sensor(foot.link),
-            type=mujoco.mjtSensor.mjSENS_CONTACT,
-            objtype=mujoco.mjtObj.mjOBJ_GEOM,
-            objname=foot_geom(foot.link),
-            reftype=mujoco.mjtObj.mjOBJ_GEOM,
-            refname=GROUND,
-        )
-        # [data fields, reduction, slots], as <contact data="force" reduce="maxforce" num="1"/> compiles
-        # (read back from a compiled MJCF): the force of the one sphere-plane contact, contact frame.
-        sensor.intprm[:3] = [1 << int(mujoco.mjtConDataField.mjCONDATA_FORCE), _CONTACT_REDUCE_MAXFORCE, 1]
+        if tiles is None:
+            sensor = spec.add_sensor(
+                name=foot_sensor(foot.link),
+                type=mujoco.mjtSensor.mjSENS_CONTACT,
+                objtype=mujoco.mjtObj.mjOBJ_GEOM,
+                objname=foot_geom(foot.link),
+                reftype=mujoco.mjtObj.mjOBJ_GEOM,
+                refname=GROUND,
+            )
+            # [data fields, reduction, slots], as <contact data="force" reduce="maxforce" num="1"/> compiles
+            # (read back from a compiled MJCF): the force of the one sphere-plane contact, contact frame.
+            sensor.intprm[:3] = [1 << int(mujoco.mjtConDataField.mjCONDATA_FORCE), _CONTACT_REDUCE_MAXFORCE, 1]
+        else:
+            # Every contact of the foot with the world body (tiles and plane), summed: netforce, world axes.
+            sensor = spec.add_sensor(
+                name=foot_sensor(foot.link),
+                type=mujoco.mjtSensor.mjSENS_CONTACT,
+                objtype=mujoco.mjtObj.mjOBJ_GEOM,
+                objname=foot_geom(foot.link),
+                reftype=mujoco.mjtObj.mjOBJ_BODY,
+                refname=_WORLD,
+            )
+            sensor.intprm[:3] = [1 << int(mujoco.mjtConDataField.mjCONDATA_FORCE), _CONTACT_REDUCE_NETFORCE, 1]
     return spec
 
 
@@ -214,6 +304,84 @@ def _add_floating_base(spec: mujoco.MjSpec, robot: Robot) -> None:
     opt.noslip_iterations = 0
 
 
+@dataclass(frozen=True)
+class TileField:
+    """The tiles of a ``TileGround`` that the MuJoCo model holds: the square grid of tiles (i, j), tile
+    (i, j) spanning [i t, (i+1) t) x [j t, (j+1) t) (``TileGround``'s floor(xy / t) indexing), that
+    covers +-``half_width_m`` around the origin; one box geom each, whose top is that tile's height."""
+
+    ground: TileGround
+    half_width_m: float = TILE_FIELD_HALF_M
+
+    def __post_init__(self):
+        if self.half_width_m <= 0:
+            raise ValueError(f"half_width_m must be > 0, got {self.half_width_m}")
+        if len(self.index) > MAX_TILES:
+            raise ValueError(
+                f"{len(self.index)} tiles of {self.ground.tile_m} m cover +-{self.half_width_m} m: more than "
+                f"MAX_TILES = {MAX_TILES}; use larger tiles or a smaller field"
+            )
+
+    @property
+    def index(self) -> np.ndarray:
+        """(K, 2) int64 tile indices (i, j), row-major: the geoms' order."""
+        k = int(np.ceil(self.half_width_m / self.ground.tile_m - 1e-9))
+        i, j = np.meshgrid(np.arange(-k, k), np.arange(-k, k), indexing="ij")
+        return np.stack([i.ravel(), j.ravel()], axis=1)
+
+    @property
+    def centres_m(self) -> np.ndarray:
+        """(K, 2) the tiles' centres, xy."""
+        return (self.index + 0.5) * self.ground.tile_m
+
+    @property
+    def half_height_m(self) -> float:
+        return self.ground.amplitude_m + (PLANE_DROP_M + TILE_DEPTH_M) / 2
+
+    @property
+    def plane_z_m(self) -> float:
+        """Height of the plane beyond the field (below every tile's top)."""
+        return -self.ground.amplitude_m - PLANE_DROP_M
+
+    def heights_m(self, env: np.ndarray) -> np.ndarray:
+        """(n, K) the tiles' top heights in environments ``env`` (n,): ``TileGround`` at their centres."""
+        env = np.asarray(env).reshape(-1)
+        return self.ground(np.broadcast_to(self.centres_m, (len(env), *self.centres_m.shape)), env)
+
+    def geom_z_m(self, env: np.ndarray) -> np.ndarray:
+        """(n, K) the tile boxes' centre heights (geom_pos z) in environments ``env``."""
+        return self.heights_m(env) - self.half_height_m
+
+
+def tile_geom(i: int, j: int) -> str:
+    """The name of tile (i, j)'s box geom."""
+    return f"tile_{i}_{j}"
+
+
+def _add_tiles(spec: mujoco.MjSpec, robot: Robot, tiles: TileField) -> None:
+    """Tile boxes in the world body and the feet-only contact filter (the module docstring, "Uneven ground")."""
+    spec.geom(GROUND).pos = [0.0, 0.0, tiles.plane_z_m]
+    half = tiles.ground.tile_m / 2
+    hz = tiles.half_height_m
+    for (i, j), (x, y) in zip(tiles.index, tiles.centres_m, strict=True):
+        box = spec.worldbody.add_geom(
+            name=tile_geom(int(i), int(j)), type=mujoco.mjtGeom.mjGEOM_BOX, size=[half, half, hz], pos=[x, y, -hz]
+        )
+        # conaffinity only: a tile meets what has a contype (the feet), never another tile or a link.
+        box.contype, box.conaffinity = 0, 1
+        box.priority, box.condim = 0, 3
+        box.friction = [robot.ground_friction, 0.0, 0.0]  # never used: the foot's priority decides
+    for foot in robot.feet:
+        sphere = spec.geom(foot_geom(foot.link))
+        # contype only: a foot meets what has a conaffinity (the tiles), never another foot.
+        sphere.contype, sphere.conaffinity = 1, 0
+        # Higher priority: the contact takes the foot's condim, friction and solref/solimp (MuJoCo's
+        # defaults, as the plane pairs'), so mu is the foot's geom_friction[0] exactly, on both tangents.
+        sphere.priority, sphere.condim = FOOT_PRIORITY, 3
+        sphere.friction = [robot.ground_friction, 0.0, 0.0]
+        sphere.margin = sphere.gap = 0.0
+
+
 def foot_geom(link: str) -> str:
     """The name of a foot's sphere geom."""
     return f"{link}_sphere"
@@ -229,8 +397,8 @@ def foot_sensor(link: str) -> str:
     return f"{link}_contact"
 
 
-def build_model(robot: Robot) -> mujoco.MjModel:
+def build_model(robot: Robot, tiles: TileField | None = None) -> mujoco.MjModel:
     try:
-        return build_spec(robot).compile()
+        return build_spec(robot, tiles).compile()
     except ValueError as exc:
         raise RobotError(f"{robot.name}: MuJoCo cannot compile the model ({str(exc).splitlines()[0]})") from None

@@ -52,6 +52,7 @@ from pipeline.sim.base import (
 )
 from pipeline.sim.contact import FloatingBaseConstraints
 from pipeline.sim.reference import PinocchioModel, build_pinocchio_model, rotation_of_wxyz
+from pipeline.sim.terrain import TileGround
 from randomization import ParamBatch
 from robots import Robot, RobotError
 
@@ -62,6 +63,172 @@ SNAP_TOLERANCE = 1e-9
 DEFAULT_LIMIT_SPEED = 10.0
 """rad/s or m/s: the speed that sizes a joint limit's reach per step (``FloatingBaseConstraints``)
 where the URDF gives no velocity limit."""
+VECTOR_SPACE_JOINTS = frozenset(
+    f"JointModel{kind}" for kind in ("RX", "RY", "RZ", "PX", "PY", "PZ", "RevoluteUnaligned", "PrismaticUnaligned")
+)
+"""Pinocchio joints whose configuration space is a vector space (integrate: q + v)."""
+FRICTION_SWEEPS = 100
+"""Most projected Gauss-Seidel sweeps of the mixed stick/slip friction solve."""
+
+
+def coulomb_friction_torque(minv: np.ndarray, v_free: np.ndarray, bound: np.ndarray, dt: float) -> np.ndarray:
+    """Coulomb friction torques (m, nv) of m environments at once, resolved on the next step's velocity.
+
+    ``minv`` (m, nv, nv): the full, symmetric M^-1 of each (C order, as ``computeMinverse`` returns
+    it); ``v_free`` (m, nv): the velocity the step reaches without friction; ``bound`` (m, nv): the
+    friction level of each dof (0: none). The friction torques are those that stop each joint within
+    this step where they can, bounded by the friction level: the box-constrained problem that
+    MuJoCo's frictionloss constraint and PyBullet's capped velocity motor solve. While every joint
+    slides the answer is -F sign(v + h a), while every one sticks it is the torque that stops them
+    (both checked directly); otherwise projected Gauss-Seidel to convergence, from the sticking
+    torques clipped to the bounds. At rest a joint sticks instead of chattering.
+
+    Batched over environments, yet each environment's result is bit for bit what it would be alone:
+    only elementwise operations mix the batch, and every product with M^-1 is the same BLAS call,
+    item by item, that one environment makes (``np.matmul`` on stacks of C-ordered matrices: gemv
+    for M^-1 tau, dot for a row of M^-1 with tau; ``np.linalg.solve``: one gesv per item). Gauss-Seidel
+    runs the same sweeps per environment, each stopping at its own convergence; two or three
+    environments are swept one at a time, which takes fewer numpy calls. A plain sum or einsum in
+    place of those products changes bits: OpenBLAS's dot fuses its multiply-adds (FMA).
+    tests/sim/test_proxy_speed_equivalence.py holds the one-environment reference.
+    """
+    direction = np.sign(v_free)
+    tau = -bound * direction
+    v_next = v_free + dt * np.matmul(minv, tau[:, :, None])[:, :, 0]
+    frictional = bound > 0.0  # bounds are >= 0: the complement is bound == 0
+    everywhere = frictional.all()
+    slide = np.sign(v_next) == direction
+    if not everywhere:
+        slide |= ~frictional
+    if slide.all():
+        return tau
+    slide = slide.all(axis=1)
+    rest = np.flatnonzero(~slide) if slide.any() else None
+    """The environments not all sliding (None: all)."""
+    if everywhere:
+        groups = [(rest, None)]
+    else:
+        if rest is not None:
+            frictional = frictional[rest]
+        if (frictional == frictional[0]).all():
+            groups = [(rest, np.flatnonzero(frictional[0]))]
+        else:  # dofs without friction differ between environments: one batch per pattern
+            rest = np.arange(len(tau)) if rest is None else rest
+            patterns, which = np.unique(frictional, axis=0, return_inverse=True)
+            groups = [(rest[which.reshape(-1) == g], np.flatnonzero(f)) for g, f in enumerate(patterns)]
+    for rows, dofs in groups:
+        m, v, b = (minv, v_free, bound) if rows is None else (minv[rows], v_free[rows], bound[rows])
+        # Every joint with friction sticking is the other closed form: the torques that stop them.
+        if dofs is None:  # every dof has friction
+            stick = np.linalg.solve(m, (-v / dt)[:, :, None])[:, :, 0]
+            holds = (np.abs(stick) <= b).all(axis=1)
+            dofs = np.arange(tau.shape[1])
+        else:
+            stuck = np.linalg.solve(m[:, dofs][:, :, dofs], (-v[:, dofs] / dt)[:, :, None])[:, :, 0]
+            stick = np.zeros_like(b)
+            stick[:, dofs] = stuck
+            holds = (np.abs(stuck) <= b[:, dofs]).all(axis=1)
+        if holds.all():
+            solved = stick
+        else:
+            # The mixed case, warm-started from the sticking torques clipped to the bounds. The
+            # group's environments that stick go through it too (one batch), their result discarded.
+            # With every bound > 0, min(max(.)) is np.clip(stick, -b, b) bit for bit, in fewer calls.
+            start = np.minimum(np.maximum(stick, -b), b) if everywhere else np.clip(stick, -b, b)
+            solved = _friction_gauss_seidel(m, v, b, start, dofs, dt, holds)
+            if holds.any():
+                solved[holds] = stick[holds]
+        if rows is None:
+            return solved
+        tau[rows] = solved
+    return tau
+
+
+def _friction_gauss_seidel(
+    minv: np.ndarray,
+    v_free: np.ndarray,
+    bound: np.ndarray,
+    tau: np.ndarray,
+    dofs: np.ndarray,
+    dt: float,
+    skip: np.ndarray,
+) -> np.ndarray:
+    """Projected Gauss-Seidel on the friction torques of the mixed stick/slip case, m environments
+    at once from the warm start ``tau`` (m, nv, modified): each sweep sets dof j's torque (j in
+    ``dofs``, in order) to the one that stops it given the others', within its bound; an environment
+    stops once a sweep moves no torque by more than 1e-12 (1 + its largest bound), at most
+    ``FRICTION_SWEEPS`` sweeps. ``skip`` (m,): environments whose result is not wanted (computed
+    anyway while batched).
+
+    A sweep of the batch costs ~9 numpy calls per dof whatever its size, one environment's sweep ~1
+    per dof: a few environments (at the start, or left unconverged) are swept one at a time."""
+    tol = 1e-12 * (1.0 + bound.max(axis=1))
+    dof_list = dofs.tolist()
+
+    def few(count: int) -> bool:
+        return count * (len(dof_list) + 3) <= 4 * len(dof_list) + 3
+
+    wanted = np.flatnonzero(~skip).tolist()
+    if few(len(wanted)):
+        for k in wanted:
+            _gauss_seidel_one(tau[k], minv[k], v_free[k], bound[k], tol[k], dof_list, dt, FRICTION_SWEEPS)
+        return tau
+    out = tau
+    left = None
+    """Positions in ``out`` still iterating (None: all)."""
+    # Per dof j: row j of every M^-1 as a stack of (1, nv) matrices (so that row @ tau is one dot
+    # per environment, the 1-D row @ tau of one environment), its velocity without friction,
+    # h M^-1_jj and its bounds.
+    diagonal, lower = dt * np.diagonal(minv, axis1=1, axis2=2), -bound
+    terms = [(j, minv[:, j, None, :], v_free[:, j], diagonal[:, j], lower[:, j], bound[:, j]) for j in dof_list]
+    tol_column = tol[:, None]
+    for sweep in range(1, FRICTION_SWEEPS + 1):
+        previous = tau.copy()
+        column = tau[:, :, None]
+        for j, row, v_j, d, lo, hi in terms:
+            tau[:, j] = np.minimum(np.maximum(tau[:, j] - (v_j + dt * np.matmul(row, column)[:, 0, 0]) / d, lo), hi)
+        # max |change| <= tol, elementwise (the same test, NaN included: it never passes).
+        within = np.abs(tau - previous) <= tol_column
+        if within.all():
+            break
+        done = within.all(axis=1)
+        if done.any():
+            keep = np.flatnonzero(~done)
+            if left is None:  # tau is out: the finished rows are in place
+                left = keep
+            else:
+                out[left] = tau
+                left = left[keep]
+            tau, tol_column = tau[keep], tol_column[keep]
+            terms = [(t[0], *(x[keep] for x in t[1:])) for t in terms]
+            if few(len(keep)):
+                for t, k in zip(tau, left.tolist(), strict=True):
+                    _gauss_seidel_one(t, minv[k], v_free[k], bound[k], tol[k], dof_list, dt, FRICTION_SWEEPS - sweep)
+                break
+    if left is None:
+        return tau
+    out[left] = tau
+    return out
+
+
+def _gauss_seidel_one(
+    tau: np.ndarray,
+    minv: np.ndarray,
+    v_free: np.ndarray,
+    bound: np.ndarray,
+    tol: float,
+    dofs: list[int],
+    dt: float,
+    sweeps: int,
+) -> None:
+    """``_friction_gauss_seidel`` for one environment, in place on ``tau``, for at most ``sweeps``."""
+    terms = [(j, minv[j], float(v_free[j]), dt * float(minv[j, j]), -float(bound[j]), float(bound[j])) for j in dofs]
+    for _ in range(sweeps):
+        previous = tau.copy()
+        for j, row, v_j, d, lo, hi in terms:
+            tau[j] = min(max(tau[j] - (v_j + dt * (row @ tau)) / d, lo), hi)
+        if np.max(np.abs(tau - previous)) <= tol:
+            return
 
 
 class PinocchioSimulator(Simulator):
@@ -121,9 +288,13 @@ class PinocchioSimulator(Simulator):
         """Joint position limits (v-order, rad or m; infinite where unlimited)."""
         self._lower_v[self._v_idx], self._upper_v[self._v_idx] = lower, upper
         self._limited_v = np.isfinite(self._lower_v) | np.isfinite(self._upper_v)
+        self._limited = bool(self._limited_v.any())
         self._limit_q_idx = np.zeros(nv, dtype=np.int64)
         """Per dof: its index in q (a limited joint is never continuous: one q entry per dof)."""
         self._limit_q_idx[self._v_idx] = self._layout.q_idx
+        self._vector_space = m.nq == m.nv and all(j.shortname() in VECTOR_SPACE_JOINTS for j in m.joints[1:])
+        """Every joint a revolute or prismatic one with bounds: pin.integrate is q + dq (the
+        fixed-base step integrates all environments in one addition)."""
         self._angle = np.tile(np.array(robot.default_pose), (num_envs, 1))
         self._q = np.stack([self._layout.to_pin_q(self._angle[i]) for i in range(num_envs)])
         self._v = np.zeros((num_envs, m.nv))
@@ -208,39 +379,14 @@ class PinocchioSimulator(Simulator):
     def _coulomb_friction(
         self, i: int, q: np.ndarray, v: np.ndarray, a_free: np.ndarray, dt: float
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Coulomb friction torque (v-order) resolved on the next step's velocity, and M^-1.
-
-        The friction torques are those that stop each joint within this step where they can,
-        bounded by the friction level: the box-constrained problem that MuJoCo's frictionloss
-        constraint and PyBullet's capped velocity motor solve. While every joint slides the answer
-        is -F sign(v + h a), while every one sticks it is the torque that stops them (both checked
-        directly); otherwise projected Gauss-Seidel to convergence.
-        At rest a joint sticks instead of chattering.
-        """
-        model, data = self._models[i], self._datas[i]
-        bound = self._friction_bound(i, v)
-        minv = pin.computeMinverse(model, data, q)
+        """Coulomb friction torque (v-order) of env i resolved on the next step's velocity
+        (``coulomb_friction_torque``), and M^-1. One environment: ``forward_dynamics``; the step
+        solves every environment's friction in one batch."""
+        minv = pin.computeMinverse(self._models[i], self._datas[i], q)
         minv[self._lower] = minv.T[self._lower]  # Pinocchio fills the upper triangle only
         v_free = v + dt * a_free
-        tau = -bound * np.sign(v_free)
-        v_next = v_free + dt * (minv @ tau)
-        if np.all((np.sign(v_next) == np.sign(v_free)) | (bound == 0.0)):
-            return tau, minv
-        # Every joint with friction sticking is the other closed form: the torques that stop them.
-        f = bound > 0
-        stick = np.zeros_like(tau)
-        stick[f] = np.linalg.solve(minv[np.ix_(f, f)], -v_free[f] / dt)
-        if np.all(np.abs(stick[f]) <= bound[f]):
-            return stick, minv
-        tau = np.clip(stick, -bound, bound)  # a warm start for the mixed case
-        for _ in range(100):
-            previous = tau.copy()
-            for j in np.flatnonzero(bound):
-                v_j = v_free[j] + dt * (minv[j] @ tau)
-                tau[j] = min(max(tau[j] - v_j / (dt * minv[j, j]), -bound[j]), bound[j])
-            if np.max(np.abs(tau - previous)) <= 1e-12 * (1.0 + np.max(bound)):
-                break
-        return tau, minv
+        tau = coulomb_friction_torque(minv[None], v_free[None], self._friction_bound(i, v)[None], dt)
+        return tau[0], minv
 
     def _friction_bound(self, i: int, v: np.ndarray) -> np.ndarray:
         """Coulomb friction level (v-order, N·m or N) of env i at v-order velocity ``v``: the bound of
@@ -288,38 +434,165 @@ class PinocchioSimulator(Simulator):
 
     def step(self, command: np.ndarray, n_substeps: int | np.ndarray | None = None) -> None:
         command = self._check_command(command)
-        h = self.dt
         substeps = self._check_substeps(n_substeps) * self.refine
         if self.robot.floating_base:
             self._step_floating(command, substeps)
             return
-        limited = bool(self._limited_v.any())
-        vi = self._v_idx
-        act_v = vi[self.robot.actuated_index]
-        command_v = np.zeros(self.model.nv)
-        pos_v = np.zeros(self.model.nv)
-        for i in range(self.num_envs):
-            q, v = self._q[i], self._v[i]
-            model = self._models[i]
-            command_v[act_v] = command[i]
-            pos_v[vi] = self._angle[i]
-            pushed = self._link_forces is not None and self._link_forces[i].any()
-            for _ in range(substeps[i]):
-                fext = None
-                if pushed:
-                    pin.forwardKinematics(model, self._datas[i], q)
-                    fext = self._external_forces(i, self._datas[i])
-                a = self._acceleration(i, q, v, self._actuator(i, command_v, pos_v, v, h), h, implicit=True, fext=fext)
-                v = v + h * a
-                landed = None
-                if limited:
-                    v, landed = self._limit_velocity(i, q, pos_v, v, h)
-                q = pin.integrate(model, q, v * h)
-                # The canonical (unwrapped) angle advances exactly as pin.integrate turns (cos, sin).
-                pos_v = pos_v + h * v
-                if landed is not None:
-                    q, pos_v, v = self._land(i, q, pos_v, v, landed)
-            self._q[i], self._v[i], self._angle[i] = q, v, pos_v[vi]
+        self._step_fixed(command, substeps)
+
+    # --- the fixed-base step
+    #
+    # One physics step of length h per environment: tau from the actuator law at this step's state;
+    # a_free = aba(q, v, tau - D v); the Coulomb friction torque resolved on v + h a_free
+    # (``coulomb_friction_torque``, with M^-1 from ``computeMinverse``); a = aba on the
+    # implicit-damping model with the friction torque added (or a_free + M^-1 tau_f without
+    # damping); v += h a; the joint limits (``_limit_velocity``); q = integrate(q, h v).
+    # The environments are stepped together, one physics step at a time: the Pinocchio calls go
+    # environment by environment (each on its own model and data, in the order above), everything
+    # else is one batched operation whose every element is computed exactly as for that environment
+    # alone, so each environment's trajectory is bit for bit that of stepping it by itself
+    # (tests/sim/test_proxy_speed_equivalence.py).
+
+    def _step_fixed(self, command: np.ndarray, substeps: np.ndarray) -> None:
+        n, nv, vi = self.num_envs, self.model.nv, self._v_idx
+        command_v = np.zeros((n, nv))
+        command_v[:, vi[self.robot.actuated_index]] = command
+        pos_v = np.zeros((n, nv))
+        pos_v[:, vi] = self._angle
+        q, v = self._q, self._v
+        forces = self._link_forces
+        pushed = set() if forces is None else set(np.flatnonzero(forces.reshape(n, -1).any(axis=1)).tolist())
+        everyone = np.arange(n)
+        plan = self._fixed_plan(everyone)
+        for k in range(int(substeps.max())):
+            if substeps.min() > k:
+                q, v, pos_v = self._physics_step_fixed(plan, slice(None), q, v, pos_v, command_v, pushed)
+            else:
+                ids = np.flatnonzero(substeps > k)
+                q[ids], v[ids], pos_v[ids] = self._physics_step_fixed(
+                    self._fixed_plan(ids), ids, q[ids], v[ids], pos_v[ids], command_v[ids], pushed
+                )
+        self._q[:], self._v[:], self._angle[:] = q, v, pos_v[:, vi]
+
+    def _fixed_plan(self, ids: np.ndarray) -> dict:
+        """Who takes which Pinocchio calls in a physics step of fixed-base envs ``ids`` (positions k
+        in ``ids``): "ids", "id_list"; "friction": the positions with joint friction (None: all),
+        whose first aba and M^-1 are on "first" (model, data) pairs; "second": the (position, model,
+        data) of the second aba (the implicit-damping model where the env has damping), which
+        friction without damping skips ("explicit": those positions, None: none); "models": the
+        model of every position (pin.integrate)."""
+        models, datas, implicit = self._models, self._datas, self._implicit
+        id_list = ids.tolist()
+        friction, damping = self._has_friction[ids], self._has_damping[ids]
+        fk = None if friction.all() else np.flatnonzero(friction)
+        fk_list = list(range(len(id_list))) if fk is None else fk.tolist()
+        explicit = friction & ~damping
+        second = [
+            (k, implicit[i] if damping[k] else models[i], datas[i]) for k, i in enumerate(id_list) if not explicit[k]
+        ]
+        return {
+            "ids": ids,
+            "id_list": id_list,
+            "friction": fk,
+            "friction_list": fk_list,
+            "first": [(models[id_list[k]], datas[id_list[k]]) for k in fk_list],
+            "explicit": np.flatnonzero(explicit) if explicit.any() else None,
+            "explicit_in_friction": explicit[fk_list] if explicit.any() else None,
+            "second": second,
+            "models": [models[i] for i in id_list],
+        }
+
+    def _physics_step_fixed(
+        self,
+        plan: dict,
+        rows,
+        q: np.ndarray,
+        v: np.ndarray,
+        pos_v: np.ndarray,
+        command_v: np.ndarray,
+        pushed: set[int],
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One physics step of the fixed-base envs of ``plan`` (``_fixed_plan``; ``rows``: its ids as
+        an index, a slice when all) from their q, v and canonical positions in v-order (``pos_v``);
+        returns the next ones (new arrays). ``pushed``: the envs with held link forces."""
+        h, ids, id_list = self.dt, plan["ids"], plan["id_list"]
+        total = self._actuator(rows, command_v, pos_v, v, h) - self._damping_v[rows] * v
+        aba = pin.aba
+        extra = {}
+        """Per position in ``ids`` of a pushed env: its external forces (aba's trailing argument)."""
+        if pushed:
+            models, datas = self._models, self._datas
+            for k, i in enumerate(id_list):
+                if i in pushed:
+                    pin.forwardKinematics(models[i], datas[i], q[k])
+                    extra[k] = (self._external_forces(i, datas[i]),)
+        fk, fk_list = plan["friction"], plan["friction_list"]
+        if fk_list:
+            minverse = pin.computeMinverse
+            a_free, minv = [], []
+            if extra:
+                for k, (model, data) in zip(fk_list, plan["first"], strict=True):
+                    a_free.append(aba(model, data, q[k], v[k], total[k], *extra.get(k, ())))
+                    minv.append(minverse(model, data, q[k]))
+            elif fk is None:
+                for (model, data), qk, vk, tk in zip(plan["first"], q, v, total, strict=True):
+                    a_free.append(aba(model, data, qk, vk, tk))
+                    minv.append(minverse(model, data, qk))
+            else:
+                for k, (model, data) in zip(fk_list, plan["first"], strict=True):
+                    a_free.append(aba(model, data, q[k], v[k], total[k]))
+                    minv.append(minverse(model, data, q[k]))
+            a_free, minv = np.array(a_free), np.array(minv)
+            # Pinocchio fills the upper triangle only.
+            if minv.shape[1] == 2:
+                minv[:, 1, 0] = minv[:, 0, 1]
+            else:
+                flat = minv.reshape(len(a_free), -1)
+                flat[:, self._minv_lower] = flat[:, self._minv_upper]
+            if fk is None:
+                tau_f = coulomb_friction_torque(minv, v + h * a_free, self._friction_bound(rows, v), h)
+                total = total + tau_f
+            else:
+                tau_f = coulomb_friction_torque(minv, v[fk] + h * a_free, self._friction_bound(ids[fk], v[fk]), h)
+                total[fk] = total[fk] + tau_f
+        explicit = plan["explicit"]
+        if explicit is None and not extra:
+            a = np.array(
+                [
+                    aba(model, data, qk, vk, tk)
+                    for (_, model, data), qk, vk, tk in zip(plan["second"], q, v, total, strict=True)
+                ]
+            )
+        else:
+            a = np.empty_like(v)
+            if explicit is not None:
+                # Friction without damping: a = a_free + M^-1 tau_f, no second aba.
+                on = plan["explicit_in_friction"]
+                a[explicit] = a_free[on] + np.matmul(minv[on], tau_f[on][:, :, None])[:, :, 0]
+            for k, model, data in plan["second"]:
+                a[k] = aba(model, data, q[k], v[k], total[k], *extra.get(k, ()))
+        v = v + h * a
+        hv = h * v
+        ahead = pos_v + hv
+        landed = []
+        if self._limited:
+            out = (ahead < self._lower_v) | (ahead > self._upper_v)
+            if out.any():
+                for k in np.flatnonzero(out.any(axis=1)).tolist():
+                    v[k], stopped = self._limit_velocity(id_list[k], q[k], pos_v[k], v[k], h)
+                    landed.append((k, stopped))
+                hv = h * v
+                ahead = pos_v + hv
+        if self._vector_space:
+            q = q + hv  # what pin.integrate does on revolute and prismatic joints (q + v h: v h == h v)
+        else:
+            integrate = pin.integrate
+            q = np.array([integrate(model, qk, dq) for model, qk, dq in zip(plan["models"], q, hv, strict=True)])
+        # The canonical (unwrapped) angle advances exactly as pin.integrate turns (cos, sin).
+        pos_v = ahead
+        for k, stopped in landed:
+            q[k], pos_v[k], v[k] = self._land(id_list[k], q[k], pos_v[k], v[k], stopped)
+        return q, v, pos_v
 
     # --- the floating-base step (see the module docstring)
 
@@ -538,6 +811,13 @@ class PinocchioSimulator(Simulator):
         if not self.robot.feet:
             return super().foot_contacts()
         return FootContacts(self._foot_force.copy(), self._foot_force > 0.0)
+
+    def set_uneven_ground(self, ground: TileGround | None) -> None:
+        """Tiles under the feet (``terrain.TileGround``: each foot stands on the tile under its
+        sphere's centre, flat, normal +z), or the plane with None."""
+        if not self.robot.floating_base:
+            raise UnsupportedParamError(f"robot '{self.robot.name}' is fixed to the world: it has no ground")
+        self.constraints.ground_height = ground
 
     def set_ground_slope(self, slope_rad: np.ndarray) -> None:
         if not self.robot.floating_base:

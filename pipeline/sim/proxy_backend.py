@@ -21,7 +21,7 @@ never built with half a profile:
   sphere's radius + foot_radius_error_m, the ground tilted by ground_slope_rad on top of any slope
   the caller sets (``set_ground_slope``), and uneven ground of square tiles (``GROUND_TILE_M``)
   with heights uniform in +-ground_step_height_m, a fixed terrain per environment
-  (``contact.TileGround``). Fixed-base robots ignore these terms.
+  (``terrain.TileGround``). Fixed-base robots ignore these terms.
 The loop terms (latency, control-period jitter, sensor noise, bias and quantisation) act on the
 command and observation streams, in the task environment (they are properties of the loop, not of
 physics): pass ``profile.loop`` to it.
@@ -33,8 +33,8 @@ import numpy as np
 import pinocchio as pin
 
 from pipeline.sim.base import JointState
-from pipeline.sim.contact import TileGround
 from pipeline.sim.pinocchio_backend import PinocchioSimulator
+from pipeline.sim.terrain import TileGround
 from randomization import ParamBatch
 from randomization.profiles import GROUND_TILE_M, RealityProfile
 from robots import Robot, RobotError
@@ -59,7 +59,7 @@ class ProxySimulator(PinocchioSimulator):
         self.profile = profile
         if robot.floating_base:
             if terms.ground_step_height_m > 0:
-                self.constraints.ground_height = TileGround(GROUND_TILE_M, terms.ground_step_height_m)
+                self.set_uneven_ground(TileGround(GROUND_TILE_M, terms.ground_step_height_m))
             self.set_ground_slope(np.zeros(num_envs))
         # Unnamed, the payload rides on a legged robot's trunk (what it carries), else on the arm's
         # last massive link (a tool).

@@ -14,6 +14,7 @@ from pipeline.sim import make_simulator
 from pipeline.sim.base import BASE_DOFS, BaseState, JointState, UnsupportedParamError, gravity_in_plane
 from pipeline.sim.mjcf import FREE_JOINT, GROUND, foot_geom
 from pipeline.sim.standing import stand_start, stand_targets
+from pipeline.sim.terrain import TileGround
 from randomization import ParamBatch
 from tests.support import state_of
 
@@ -275,6 +276,7 @@ def test_only_the_feet_touch_the_ground(go1):
     pairs = {frozenset((m.geom(m.pair_geom1[p]).name, m.geom(m.pair_geom2[p]).name)) for p in range(m.npair)}
     assert pairs == {frozenset((foot_geom(f.link), GROUND)) for f in go1.feet}
     assert np.all(m.pair_dim == 3)
+    assert sim.tiles is None and m.ngeom == 1 + len(go1.feet)  # the plane and the feet: no tiles unless asked
 
 
 def test_a_push_on_a_link_changes_the_momentum_by_its_impulse(go1):
@@ -312,3 +314,6 @@ def test_fixed_base_robots_keep_contacts_off_and_have_no_feet(name):
     assert sim.state().base is None
     with pytest.raises(UnsupportedParamError, match="no ground"):
         sim.set_ground_slope(np.zeros(2))
+    with pytest.raises(UnsupportedParamError, match="no ground"):
+        sim.set_uneven_ground(TileGround(0.25, 0.01))
+    assert sim.model.ngeom == make_simulator("mujoco", robot, 1).model.ngeom  # nothing was added

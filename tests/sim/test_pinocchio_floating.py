@@ -9,9 +9,9 @@ import pytest
 
 import robots
 from pipeline.sim import make_simulator
-from pipeline.sim.contact import TileGround
 from pipeline.sim.pinocchio_backend import PinocchioSimulator
 from pipeline.sim.standing import stand_height_m, stand_start, stand_targets
+from pipeline.sim.terrain import TileGround
 from randomization import ParamBatch, PhysicsParams
 from randomization.profiles import PROFILES, make_profile
 from tests.support import state_of
@@ -155,3 +155,20 @@ def test_an_unconverged_solve_makes_the_episode_untrusted():
         sim.step(np.tile(stand_targets(GO1), (2, 1)))
     assert sim.untrusted().all()
     assert not make_simulator("mujoco", GO1, 2).untrusted().any()
+
+
+@pytest.mark.parametrize("backend", ["mujoco", "pinocchio"])
+def test_the_same_tiles_stand_the_go1_alike_in_mujoco_and_the_proxy(backend):
+    """Both engines read one terrain per environment index: standing on it, each base's height follows
+    that environment's tiles, and MuJoCo sits only its soft-contact sink (2-3 mm) below Pinocchio."""
+    ground = TileGround(0.25, 0.02)
+    heights = {}
+    for name in (backend, "pinocchio"):
+        sim = make_simulator(name, GO1, 3)
+        sim.set_uneven_ground(ground)
+        heights[name] = _stand(sim, 1.0, n=3).base.pos_w[:, 2]
+    flat = stand_height_m(GO1)
+    assert np.ptp(heights["pinocchio"]) > 2e-3  # the three terrains differ
+    assert np.all(np.abs(heights["pinocchio"] - flat) < 0.03)
+    sink = heights["pinocchio"] - heights[backend]
+    assert np.all(sink >= -1e-6) and np.all(sink < 4e-3)
