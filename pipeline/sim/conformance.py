@@ -165,27 +165,29 @@ def _run_stand(
     )
 
 
-def _airborne_states(robot: Robot, n: int, rng: np.random.Generator) -> JointState:
+def airborne_states(robot: Robot, n: int, rng: np.random.Generator, speed: float = 2.0) -> JointState:
+    """Random states within the joint limits (5 % margin), any orientation, moving (joint and base
+    angular speeds up to ``speed``), 5-6 m above the ground: no foot can reach it within a step."""
     lower, upper = robot.position_limits()
     lower = np.where(np.isfinite(lower), lower, -np.pi)
     upper = np.where(np.isfinite(upper), upper, np.pi)
     margin = 0.05 * (upper - lower)
     pos = rng.uniform(lower + margin, upper - margin, size=(n, robot.n_joints))
-    vel = rng.uniform(-2.0, 2.0, size=(n, robot.n_joints))
+    vel = rng.uniform(-speed, speed, size=(n, robot.n_joints))
     quat = rng.normal(size=(n, 4))
     quat /= np.linalg.norm(quat, axis=1, keepdims=True)
     base = BaseState(
         np.column_stack([rng.uniform(-1, 1, size=(n, 2)), rng.uniform(5.0, 6.0, size=n)]),
         quat,
         rng.uniform(-1.0, 1.0, size=(n, 3)),
-        rng.uniform(-2.0, 2.0, size=(n, 3)),
+        rng.uniform(-speed, speed, size=(n, 3)),
     )
     return JointState(pos, vel, base)
 
 
 def free_fall_rows(robot: Robot, backends: tuple[str, ...], samples: int, seed: int) -> list[ConformanceRow]:
     rng = np.random.default_rng([seed, 1])
-    state = _airborne_states(robot, samples, rng)
+    state = airborne_states(robot, samples, rng)
     torque = np.zeros((samples, robot.n_joints))
     torque[:, robot.actuated_index] = rng.uniform(-0.2, 0.2, size=(samples, len(robot.actuated))) * np.array(
         robot.torque_limit

@@ -194,6 +194,15 @@ def build_spec(robot: Robot, tiles: TileField | None = None) -> mujoco.MjSpec:
     # defaults, so the caller can end that episode as diverged.
     spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
     spec.option.gravity = [0.0, 0.0, -9.81]
+    _add_joints_and_sensors(spec, robot)
+    _add_actuators(spec, robot)
+    _add_foot_sensors(spec, robot, tiles)
+    return spec
+
+
+def _add_joints_and_sensors(spec: mujoco.MjSpec, robot: Robot) -> None:
+    """Joint friction as a one-step constraint, no actuator-force clamp on the joints, and a position
+    and velocity sensor per joint, in ``robot.joint_names`` order."""
     joints = {j.name: j for j in spec.joints}
     # Coulomb friction resolved on the next step's velocity, as in the other backends: MuJoCo's
     # soft frictionloss constraint targets the acceleration -v / (dmax * timeconst / 2), so this
@@ -217,6 +226,10 @@ def build_spec(robot: Robot, tiles: TileField | None = None) -> mujoco.MjSpec:
             objtype=mujoco.mjtObj.mjOBJ_JOINT,
             objname=name,
         )
+
+
+def _add_actuators(spec: mujoco.MjSpec, robot: Robot) -> None:
+    """One joint actuator per actuated joint: the command semantics of ``pipeline.sim.base``."""
     for name, kp, kd, limit in zip(robot.actuated, robot.kp, robot.kd, robot.torque_limit, strict=True):
         act = spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
@@ -231,6 +244,10 @@ def build_spec(robot: Robot, tiles: TileField | None = None) -> mujoco.MjSpec:
         act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
         act.forcerange = [-limit, limit]
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+
+
+def _add_foot_sensors(spec: mujoco.MjSpec, robot: Robot, tiles: TileField | None) -> None:
+    """One contact-force sensor per foot (after the joint sensors, whose addresses stay put)."""
     for foot in robot.feet:
         if tiles is None:
             sensor = spec.add_sensor(
@@ -255,7 +272,6 @@ def build_spec(robot: Robot, tiles: TileField | None = None) -> mujoco.MjSpec:
                 refname=_WORLD,
             )
             sensor.intprm[:3] = [1 << int(mujoco.mjtConDataField.mjCONDATA_FORCE), _CONTACT_REDUCE_NETFORCE, 1]
-    return spec
 
 
 def _add_floating_base(spec: mujoco.MjSpec, robot: Robot) -> None:

@@ -14,6 +14,7 @@ import pytest
 import robots
 from pipeline.sim import UnsupportedParamError, make_simulator
 from pipeline.sim.base import BASE_DOFS, BaseState, JointState, gravity_in_plane
+from pipeline.sim.conformance import airborne_states
 from pipeline.sim.standing import stand_height_m, stand_start, stand_targets
 from randomization import ParamBatch, PhysicsParams
 
@@ -66,22 +67,6 @@ class _Pin:
         return pin.computeTotalMass(self.model) * self.data.vcom[0]
 
 
-def _airborne(robot: robots.Robot, n: int, rng: np.random.Generator, speed: float = 2.0) -> JointState:
-    """Random states well inside the joint limits, any orientation, moving, 5 m up."""
-    lower, upper = robot.position_limits()
-    margin = 0.1 * (upper - lower)
-    quat = rng.normal(size=(n, 4))
-    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
-    base = BaseState(
-        np.column_stack([rng.uniform(-1, 1, size=(n, 2)), rng.uniform(5.0, 6.0, size=n)]),
-        quat,
-        rng.uniform(-1.0, 1.0, size=(n, 3)),
-        rng.uniform(-speed, speed, size=(n, 3)),
-    )
-    pos = rng.uniform(lower + margin, upper - margin, size=(n, robot.n_joints))
-    return JointState(pos, rng.uniform(-speed, speed, size=(n, robot.n_joints)), base)
-
-
 def _no_joint_friction(robot: robots.Robot, n: int) -> ParamBatch:
     """Joint Coulomb friction off (Pinocchio's aba has none; it is set-valued, not a torque)."""
     return ParamBatch.from_params(
@@ -104,7 +89,7 @@ def test_base_state_round_trips_through_the_offset_com_frame(go1, sim_of):
     COM pose through as the base pose (off by 22 mm), drops the w x r term or the inertial rotation."""
     n = 8
     sim = sim_of(go1, n)
-    state = _airborne(go1, n, np.random.default_rng(0))
+    state = airborne_states(go1, n, np.random.default_rng(0))
     sim.reset(state)
     back = sim.state()
     for field in ("pos_w", "quat_wxyz", "lin_vel_w", "ang_vel_b"):
@@ -196,7 +181,7 @@ def test_forward_dynamics_matches_pinocchio_at_random_moving_states(go1, sim_of)
     (the Coriolis terms of a spinning base are large) and a missing lever-arm term."""
     n = 16
     rng = np.random.default_rng(1)
-    state = _airborne(go1, n, rng)
+    state = airborne_states(go1, n, rng)
     torque = rng.uniform(-0.2, 0.2, size=(n, go1.n_joints)) * np.array(go1.torque_limit)
     sim = sim_of(go1, n)
     sim.set_params(_no_joint_friction(go1, n))
@@ -227,7 +212,7 @@ def test_an_airborne_rollout_tracks_pinocchio(go1, sim_of):
     Pinocchio step)."""
     n = 3
     rng = np.random.default_rng(2)
-    state = _airborne(go1, n, rng, speed=0.5)
+    state = airborne_states(go1, n, rng, speed=0.5)
     torque = rng.uniform(-0.2, 0.2, size=(n, go1.n_joints))
     sim = sim_of(go1, n)
     sim.set_params(_no_joint_friction(go1, n))
