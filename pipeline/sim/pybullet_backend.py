@@ -70,6 +70,7 @@ client, so all environments share one slope.
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 import xml.etree.ElementTree as ET
@@ -99,6 +100,11 @@ GROUND_GROUP = 1
 FOOT_GROUP = 2
 """Collision group of every foot of every copy; it collides with GROUND_GROUP only, so the copies,
 which overlap in space, never touch each other, and no other link touches anything."""
+ENV_SPACING_M = 2.0
+"""Floating-base copies stand on a grid this far apart (each copy's world frame is offset by its grid
+point, which the canonical state never shows). They could share one spot -- collision filtering keeps
+them from touching -- but Bullet's broadphase would still pair every copy's link AABBs with every
+other's before the filter: measured 250 us per environment and physics step at 100 Go1 copies."""
 LIFT_M = 100.0
 """How far ``forward_dynamics`` lifts floating bases for its step: clear of the ground (contacts
 bypassed); the dynamics of a free base do not depend on where it is."""
@@ -157,6 +163,13 @@ _XYZW = [1, 2, 3, 0]
 _WXYZ = [3, 0, 1, 2]
 
 
+def _grid_offsets(n: int) -> np.ndarray:
+    """(n, 3) points of a square grid ``ENV_SPACING_M`` apart in the ground plane."""
+    side = math.ceil(math.sqrt(n))
+    k = np.arange(n)
+    return np.column_stack([(k % side) * ENV_SPACING_M, (k // side) * ENV_SPACING_M, np.zeros(n)])
+
+
 class PybulletSimulator(Simulator):
     name = "pybullet"
     # PyBullet cannot move a loaded link's inertial frame, and has no rotor inertia.
@@ -191,6 +204,8 @@ class PybulletSimulator(Simulator):
             raise RobotError(f"{robot.name}: PyBullet cannot load the URDF ({exc})") from None
         finally:
             os.unlink(path)
+        self._offset_w = _grid_offsets(num_envs) if robot.floating_base else np.zeros((num_envs, 3))
+        """(N, 3) m: where each copy's world frame sits in the shared physics world (``ENV_SPACING_M``)."""
         body = self.bodies[0]
         index = {c.getJointInfo(body, j)[1].decode(): j for j in range(c.getNumJoints(body))}
         link_index = {c.getJointInfo(body, j)[12].decode(): j for j in range(c.getNumJoints(body))}
@@ -301,7 +316,12 @@ class PybulletSimulator(Simulator):
         lever = np.einsum("nij,nj->ni", rot, self._com_pos[ids])  # base origin -> COM, world axes
         omega = np.einsum("nij,nj->ni", rot, base.ang_vel_b)
         com_quat = _quat_mul(quat, self._com_quat[ids])
-        return base.pos_w + lever, com_quat[:, _XYZW], base.lin_vel_w + np.cross(omega, lever), omega
+        return (
+            base.pos_w + self._offset_w[ids] + lever,
+            com_quat[:, _XYZW],
+            base.lin_vel_w + np.cross(omega, lever),
+            omega,
+        )
 
     def _base_quat(self, com_quat_xyzw: np.ndarray) -> np.ndarray:
         """(N, 4) the base frame's quaternion (wxyz) of PyBullet's inertial-frame one, its sign the
@@ -319,7 +339,9 @@ class PybulletSimulator(Simulator):
         quat = self._base_quat(quat_xyzw)
         rot = _quat_matrix(quat)
         lever = np.einsum("nij,nj->ni", rot, self._com_pos)
-        return BaseState(pos - lever, quat, vel - np.cross(omega, lever), np.einsum("nji,nj->ni", rot, omega))
+        return BaseState(
+            pos - self._offset_w - lever, quat, vel - np.cross(omega, lever), np.einsum("nji,nj->ni", rot, omega)
+        )
 
     def _joint_state(self) -> tuple[np.ndarray, np.ndarray]:
         pos = np.empty((self.num_envs, self.robot.n_joints))

@@ -106,7 +106,8 @@ def test_base_state_round_trips_through_the_offset_com_frame(go1, sim_of):
         w = rot @ state.base.ang_vel_b[i]
         pos, quat_xyzw = sim.client.getBasePositionAndOrientation(body)
         vel, omega = sim.client.getBaseVelocity(body)
-        np.testing.assert_allclose(pos, state.base.pos_w[i] + rot @ com, atol=1e-12)
+        # Each copy stands at its own grid point of the shared world (ENV_SPACING_M apart).
+        np.testing.assert_allclose(pos, state.base.pos_w[i] + sim._offset_w[i] + rot @ com, atol=1e-12)
         np.testing.assert_allclose(vel, state.base.lin_vel_w[i] + np.cross(w, rot @ com), atol=1e-12)
         np.testing.assert_allclose(omega, w, atol=1e-12)
         principal = rot.T @ np.array(pb.getMatrixFromQuaternion(quat_xyzw)).reshape(3, 3)
@@ -412,3 +413,22 @@ def test_a_push_moves_the_floating_robot_by_its_impulse(go1, sim_of):
     np.testing.assert_allclose(ref.momentum(after, 1) - before[1], [0.0, 0.0, -go1.mass_kg * G * t], atol=1e-5)
     pushed = ref.momentum(after, 0) - before[0] - (ref.momentum(after, 1) - before[1])
     np.testing.assert_allclose(pushed, force[0, go1.link_names.index("FR_hip")] * 2 * go1.control_dt_s, rtol=1e-3)
+
+
+def test_copies_stand_apart_in_the_shared_world_and_the_state_does_not_show_it():
+    """Bullet pairs every overlapping AABB before its collision filter, so copies sharing a spot made a
+    step O(N^2); spaced on a grid, the canonical states of identical environments stay identical."""
+    from pipeline.sim.pybullet_backend import ENV_SPACING_M
+    from pipeline.sim.standing import stand_start, stand_targets
+
+    go1 = robots.load("go1")
+    sim = make_simulator("pybullet", go1, 4)
+    sim.reset(stand_start(go1, 4))
+    for _ in range(20):
+        sim.step(np.tile(stand_targets(go1), (4, 1)))
+    raw = np.array([sim.client.getBasePositionAndOrientation(b)[0] for b in sim.bodies])
+    gaps = np.linalg.norm(raw[:, None, :2] - raw[None, :, :2], axis=2) + np.eye(4) * ENV_SPACING_M
+    assert gaps.min() >= ENV_SPACING_M * 0.99
+    state = sim.state()
+    np.testing.assert_allclose(state.base.pos_w, np.tile(state.base.pos_w[0], (4, 1)), atol=1e-9)
+    sim.close()
