@@ -94,9 +94,12 @@ pipeline: parity report ## run the default experiment end to end: parity, train,
 	@echo "pipeline done. Report: $(abspath $(RUN)/report/index.html)"
 	@echo "Recording: $(RUN)/report/recording.rrd (make view)"
 
+# The viewer's servers (web viewer 9090, gRPC 9876) listen on VIEW_ADDR only: rerun's own default
+# is 0.0.0.0, every interface. VIEW_ADDR=0.0.0.0 opens them to the network on purpose.
+VIEW_ADDR ?= 127.0.0.1
 view: $(RUN)/report/index.html ## open EXP's recording in the Rerun viewer (the bundled web viewer without a display)
-	@$(if $(DISPLAY),,echo "no display: serving Rerun's web viewer at http://localhost:9090 (forward ports 9090 and 9876 from a remote machine; Ctrl-C stops it)")
-	$(VENV)/bin/rerun $(if $(DISPLAY),,--web-viewer) $(RUN)/report/recording.rrd
+	@$(if $(DISPLAY),,echo "no display: serving Rerun's web viewer at http://$(VIEW_ADDR):9090, listening on $(VIEW_ADDR) only (VIEW_ADDR=0.0.0.0 for every interface; from a remote machine forward ports 9090 and 9876, e.g. ssh -L 9090:127.0.0.1:9090 -L 9876:127.0.0.1:9876; Ctrl-C stops it)")
+	$(VENV)/bin/rerun --bind $(VIEW_ADDR) $(if $(DISPLAY),,--web-viewer) $(RUN)/report/recording.rrd
 
 # The CI regression gate: a small deterministic config per gated robot (pipeline/configs/regress/),
 # trained, evaluated and compared with reports/baselines/<robot>-regress.json.

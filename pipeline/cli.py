@@ -21,9 +21,19 @@ USER_ERRORS = (RobotError, ParamError, ConfigError, StageError, ContractError, A
 
 def _add_robot_args(parser: argparse.ArgumentParser) -> None:
     group = parser.add_mutually_exclusive_group(required=True)
-    group.add_argument("--robot", metavar="NAME", help="a registered robot (see `python -m pipeline robots`)")
+    group.add_argument(
+        "--robot",
+        metavar="NAME",
+        help="a registered robot (see `python -m pipeline robots`), or a robot folder given as a path (my_robots/ur5/)",
+    )
     group.add_argument(
         "--urdf", metavar="PATH", type=Path, help="your own URDF (package:// meshes are resolved or dropped)"
+    )
+    parser.add_argument(
+        "--repair",
+        action="store_true",
+        help="with --urdf: replace zero or unphysical link inertias by a solid box or sphere of the link's mass "
+        "sized from its collision geometry (each change printed as a note) instead of refusing the URDF",
     )
 
 
@@ -33,7 +43,9 @@ def cmd_robots(args: argparse.Namespace) -> int:
     names = robots.available() if args.urdf is None else [None]
     rows = []
     for name in names:
-        r = robots.resolve(name, args.urdf) if name is None else robots.load(name)
+        r = robots.resolve(name, args.urdf, args.repair) if name is None else robots.load(name)
+        for note in r.urdf.notes if args.repair else ():
+            print(f"note: {note}")
         rows.append((r.name, ", ".join(r.joint_names), ", ".join(r.actuated), r.actuator_kind))
     widths = [max(len(row[i]) for row in rows + [("name", "joints", "actuated", "actuator")]) for i in range(4)]
     print("  ".join(h.ljust(w) for h, w in zip(("name", "joints", "actuated", "actuator"), widths, strict=True)))
@@ -46,7 +58,7 @@ def cmd_parity(args: argparse.Namespace) -> int:
     import robots
     from pipeline.sim.parity import format_table, parity_json, run_parity
 
-    robot = robots.resolve(args.robot, args.urdf)
+    robot = robots.resolve(args.robot, args.urdf, args.repair)
     for note in robot.urdf.notes:
         print(f"note: {note}")
     rows = run_parity(robot, samples=args.samples, seed=args.seed, duration_s=args.duration)
@@ -193,6 +205,12 @@ def cmd_baseline(args: argparse.Namespace) -> int:
 def _add_robots_parser(sub) -> None:
     p = sub.add_parser("robots", help="list the registered robots (name, joints, actuated joints)")
     p.add_argument("--urdf", metavar="PATH", type=Path, help="describe your own URDF instead")
+    p.add_argument(
+        "--repair",
+        action="store_true",
+        help="with --urdf: replace zero or unphysical link inertias by a solid box or sphere of the link's mass "
+        "sized from its collision geometry (each change printed as a note) instead of refusing the URDF",
+    )
     p.set_defaults(func=cmd_robots)
 
 
@@ -203,10 +221,12 @@ def cmd_conformance(args: argparse.Namespace) -> int:
 
     if args.urdf is not None:
         feet = [f for f in args.feet.split(",") if f] if args.feet else None
-        robot = legged_from_urdf(args.urdf, feet, args.srdf, args.kp, args.kd)
+        robot = legged_from_urdf(args.urdf, feet, args.srdf, args.kp, args.kd, args.repair)
     else:
-        if args.feet or args.srdf:
-            raise robots.RobotError("--feet and --srdf go with --urdf (a registered robot names them in robot.toml)")
+        if args.feet or args.srdf or args.repair:
+            raise robots.RobotError(
+                "--feet, --srdf and --repair go with --urdf (a registered robot names them in robot.toml)"
+            )
         robot = robots.load(args.robot)
     rows = run_conformance(robot, samples=args.samples, seed=args.seed)
     print(format_table(robot, rows))
@@ -256,7 +276,9 @@ def _add_parity_parser(sub) -> None:
         help="check that MuJoCo, PyBullet and Pinocchio agree (accelerations, 1 s rollouts), nominal and perturbed",
     )
     _add_robot_args(p)
-    p.add_argument("--samples", type=int, default=64, help="random states for the acceleration check (default 64)")
+    p.add_argument(
+        "--samples", type=int, default=64, help="random states for the acceleration check (at least 1; default 64)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed for states, torques and command sequences (default 0)")
     p.add_argument(
         "--duration", type=float, default=1.0, metavar="S", help="rollout length in simulated seconds (default 1)"
@@ -281,7 +303,12 @@ def _add_train_parser(sub) -> None:
     )
     p.add_argument("--iterations", type=int, help="override train.iterations (with --resume: iterations to add)")
     p.add_argument("--device", choices=("cpu", "cuda"), help="override train.device")
-    p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt and replace DIR when done")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue your own run from DIR/checkpoint.pt and replace DIR when done (read with "
+        "torch.load(weights_only=True): tensors and numbers only, never rsl-rl's unpickling runner.load)",
+    )
     p.set_defaults(func=cmd_train)
 
 
@@ -290,7 +317,11 @@ def _add_evaluate_parser(sub) -> None:
         "evaluate", help="evaluate a policy in MuJoCo, PyBullet and the reality proxy, with paired episodes"
     )
     p.add_argument(
-        "--policy", required=True, type=Path, metavar="DIR", help="a train output folder (policy.pt + policy.json)"
+        "--policy",
+        required=True,
+        type=Path,
+        metavar="DIR",
+        help="a train output folder (policy.pt + policy.json), or yours (policy.onnx or policy.pt + contract.toml)",
     )
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (must not exist)")
     p.add_argument("--targets", nargs="+", metavar="T", help="mujoco-dr, pybullet, proxy-<profile> (default: all)")
@@ -376,6 +407,89 @@ def _add_baseline_parser(sub) -> None:
     p.set_defaults(func=cmd_baseline)
 
 
+def cmd_init_robot(args: argparse.Namespace) -> int:
+    from pipeline.init_robot import init_robot
+    from robots import RobotError
+
+    feet = [f for f in args.feet.split(",") if f] if args.feet else None
+    pose = {}
+    for item in (i for i in (args.pose or "").split(",") if i):
+        joint, _, value = item.partition("=")
+        try:
+            pose[joint.strip()] = float(value)
+        except ValueError:
+            raise RobotError(f"--pose: expected JOINT=VALUE, got {item!r}") from None
+    floating = True if args.floating else None
+    path, robot = init_robot(args.urdf, args.out, args.name, floating, feet, args.force, pose)
+    print(f"wrote {path} ({robot.name}: {robot.n_joints} joints, PD; lines marked REVIEW are guesses)")
+    if robot.reach is not None:
+        print(
+            f"reach: end effector '{robot.reach.link}', workspace {list(robot.reach.workspace_low_m)} .. "
+            f"{list(robot.reach.workspace_high_m)} m"
+        )
+    if robot.feet:
+        print(f"feet: {', '.join(robot.foot_names)}")
+    print(
+        f"next: python -m pipeline parity --robot {Path(args.out)}/; then a config with "
+        f'[experiment] robot = "{robot.name}", robot_dir = "{args.out}"'
+    )
+    return 0
+
+
+def _add_init_robot_parser(sub) -> None:
+    p = sub.add_parser(
+        "init-robot", help="write a first robot.toml (PD gains, end effector or feet, workspace) for your URDF"
+    )
+    p.add_argument(
+        "--urdf", required=True, metavar="FILE", help="the robot's URDF, a path or package://pkg/path (copied into DIR)"
+    )
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="the robot's folder, e.g. my_robots/NAME/")
+    p.add_argument("--name", help="robot name (default: DIR's name)")
+    p.add_argument("--floating", action="store_true", help="a floating base (default: the URDF's own root joint says)")
+    p.add_argument(
+        "--feet",
+        metavar="LINKS",
+        help="floating base: foot links, comma-separated (default: leaf links with a sphere collision)",
+    )
+    p.add_argument(
+        "--pose",
+        metavar="J=V,...",
+        help="default pose of these joints, rad or m (others: 0 kept off the limits); gains and workspace use it",
+    )
+    p.add_argument("--force", action="store_true", help="overwrite an existing DIR/robot.toml")
+    p.set_defaults(func=cmd_init_robot)
+
+
+def cmd_contract_check(args: argparse.Namespace) -> int:
+    from pipeline.contract_check import format_table, table
+
+    rows, claims = table(args.policy)
+    print(format_table(rows, claims))
+    failed = [r for r in rows if not r.ok]
+    for row in failed:
+        print(f"mismatch: {row.mismatch()}", file=sys.stderr)
+    if failed:
+        print(f"contract-check FAILED: {len(failed)} of {len(rows)} rows disagree", file=sys.stderr)
+        return 1
+    print(f"contract-check passed: {len(rows)} rows")
+    return 0
+
+
+def _add_contract_check_parser(sub) -> None:
+    p = sub.add_parser(
+        "contract-check",
+        help="a policy's contract side by side with the robot as MuJoCo, PyBullet and Pinocchio load it (exit 1 on a mismatch)",
+    )
+    p.add_argument(
+        "--policy",
+        required=True,
+        type=Path,
+        metavar="DIR",
+        help="a policy folder: ours (policy.json + policy.pt) or yours (policy.onnx or policy.pt + contract.toml)",
+    )
+    p.set_defaults(func=cmd_contract_check)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m pipeline",
@@ -383,6 +497,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_robots_parser(sub)
+    _add_init_robot_parser(sub)
     _add_parity_parser(sub)
     _add_conformance_parser(sub)
     _add_train_parser(sub)
@@ -391,6 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_report_parser(sub)
     _add_regress_parser(sub)
     _add_baseline_parser(sub)
+    _add_contract_check_parser(sub)
     return parser
 
 

@@ -28,9 +28,14 @@ class ExperimentConfig:
     task: str
     """Task name (see pipeline.tasks.TASKS)."""
     robot: str
-    """Registered robot name."""
+    """Robot name: a registered robot (robots/<name>/), or the robot in ``robot_dir``."""
     seed: int = 1
     """Seed for environment randomness and network initialisation."""
+    robot_dir: str = ""
+    """Your own robot's folder outside robots/ (its robot.toml and URDF, e.g. written by
+    ``python -m pipeline init-robot``), relative to this config file; its robot must be called
+    ``robot``. Training copies it into the policy folder, so evaluate needs nothing else.
+    '' (default): the registered robot ``robot``."""
 
 
 @dataclass(frozen=True)
@@ -134,8 +139,11 @@ class Config:
     sweep: SweepConfig = field(default_factory=SweepConfig)
 
     def to_dict(self) -> dict:
-        """The resolved config as data; ``randomization`` is ``{field: [low, high]}`` for every field."""
+        """The resolved config as data; ``randomization`` is ``{field: [low, high]}`` for every field;
+        ``experiment.robot_dir`` only when set, so a config of a registered robot is stored as before."""
         data = dataclasses.asdict(self)
+        if not self.experiment.robot_dir:
+            del data["experiment"]["robot_dir"]
         data["randomization"] = self.randomization.to_dict()
         data["sweep"] = self.sweep.to_dict()
         return data
@@ -209,10 +217,19 @@ def _validate_experiment(e: ExperimentConfig) -> None:
 
     if e.task not in TASKS:
         raise ConfigError(f"experiment.task: unknown task {e.task!r} (choose from {', '.join(TASKS)})")
-    if e.robot not in robots.available():
-        raise ConfigError(f"experiment.robot: unknown robot {e.robot!r} (choose from {', '.join(robots.available())})")
-    if TASKS[e.task].robot_name != e.robot:
-        raise ConfigError(f"experiment.robot: task {e.task!r} is written for robot {TASKS[e.task].robot_name!r}")
+    if not e.robot_dir and e.robot not in robots.available():
+        raise ConfigError(
+            f"experiment.robot: unknown robot {e.robot!r} (choose from {', '.join(robots.available())}, "
+            "or set experiment.robot_dir to your robot's folder)"
+        )
+    try:
+        robot = robots.load(e.robot, e.robot_dir or None)
+    except robots.RobotError as exc:
+        raise ConfigError(f"experiment.robot_dir: {exc}") from None
+    try:  # a generic task (reach) says what it needs of the description, before any training
+        TASKS[e.task].check_robot(robot)
+    except robots.RobotError as exc:
+        raise ConfigError(f"experiment.robot: {exc}") from None
 
 
 def policy_memory(policy: PolicyConfig, key: str = "policy.memory"):
@@ -311,10 +328,20 @@ def validate(config: Config) -> Config:
     return config
 
 
+def _robot_dir_from(config: Config, folder: Path) -> Config:
+    """``experiment.robot_dir`` made absolute, relative to the config file's folder (the resolved
+    config that train records then names the folder wherever the command ran)."""
+    robot_dir = config.experiment.robot_dir
+    if not robot_dir or Path(robot_dir).is_absolute():
+        return config
+    resolved = str((folder / robot_dir).resolve())
+    return dataclasses.replace(config, experiment=dataclasses.replace(config.experiment, robot_dir=resolved))
+
+
 def load_config(path: str | Path) -> Config:
     path = Path(path)
     data = read_toml(path, ConfigError, missing="no such config file")
     try:
-        return validate(from_dict(Config, data))
+        return validate(_robot_dir_from(from_dict(Config, data), path.parent))
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None

@@ -17,6 +17,7 @@ import numpy as np
 from pipeline.sim import JointState, Simulator
 from pipeline.sim.base import BaseState, actuator_demand
 from pipeline.tasks import StepContext, Task
+from pipeline.tasks.base import LeggedSignals
 from randomization import PARAM_FIELDS, DomainRandomization, ParamBatch
 from randomization.profiles import LoopTerms
 from randomization.streams import episode_rng, keyed_normal, keyed_uniform
@@ -92,6 +93,11 @@ class TaskEnv:
         self.success_run = np.zeros(n, dtype=np.int64)
         """Consecutive steps in the success condition, ending at the current step."""
         self.succeeded = np.zeros(n, dtype=bool)
+        self._metric_sums = {name: np.zeros(n) for name in task.metric_names}
+        self._legged = self.robot.floating_base and bool(self.robot.feet)
+        self.air_time_s = np.zeros((n, len(self.robot.feet)))
+        self.legged: LeggedSignals | None = None
+        """The legged signals of the last step (None before the first, and for fixed-base robots)."""
         self._pushes = randomization.push_probability.high > 0 and randomization.push_force_n.high > 0
         self._encoder = self._encoder_columns()
         self.state = sim.state()
@@ -114,8 +120,9 @@ class TaskEnv:
             start += t.size
         raise ValueError(f"encoder term {self.task.encoder_term!r} is not an observation term of {self.task.name!r}")
 
-    def _ctx(self) -> StepContext:
-        return StepContext(self.state, self.goal, self.last_action)
+    def _ctx(self, state: JointState | None = None) -> StepContext:
+        state = self.state if state is None else state
+        return StepContext(state, self.goal, self.last_action, self.step_count.copy(), self.legged)
 
     def _keyed(self, draw, stream: str, size: int) -> np.ndarray:
         """(N, size) per-step draws keyed by (stream, environment, episode, step within the episode)."""
@@ -141,13 +148,17 @@ class TaskEnv:
             perturbation[:, self._encoder] = 0.0
         terms = true_terms
         if measured is not self.state.joint_pos:
-            terms = self.task.terms(
-                StepContext(JointState(measured, self.state.joint_vel), self.goal, self.last_action)
-            )
+            terms = self.task.terms(self._ctx(JointState(measured, self.state.joint_vel, self.state.base)))
         noisy = self.contract.assemble(terms, perturbation)
         p = self.sim.params
+        extra = self.task.privileged_terms(self._ctx())
         privileged = np.concatenate(
-            [clean, *(getattr(p, f).reshape(self.n, -1) for f in PARAM_FIELDS), self.latency[:, None].astype(float)],
+            [
+                clean,
+                *(() if extra is None else (extra,)),
+                *(getattr(p, f).reshape(self.n, -1) for f in PARAM_FIELDS),
+                self.latency[:, None].astype(float),
+            ],
             axis=1,
         )
         return noisy, privileged
@@ -177,7 +188,13 @@ class TaskEnv:
         self.latency[ids] = latency
         self.noise_scale[ids] = noise_scale
         self.obs_bias[ids] = np.stack(bias)
-        start = JointState(np.concatenate([s.joint_pos for s in starts]), np.concatenate([s.joint_vel for s in starts]))
+        base = None
+        if starts[0].base is not None:
+            fields = ("pos_w", "quat_wxyz", "lin_vel_w", "ang_vel_b")
+            base = BaseState(*(np.concatenate([getattr(s.base, f) for s in starts]) for f in fields))
+        start = JointState(
+            np.concatenate([s.joint_pos for s in starts]), np.concatenate([s.joint_vel for s in starts]), base
+        )
         self.sim.reset(start, ids)
         self.goal[ids] = np.concatenate(goals)
         self._actions[ids] = 0.0
@@ -186,6 +203,9 @@ class TaskEnv:
         self.episode_return[ids] = 0.0
         self.success_run[ids] = 0
         self.succeeded[ids] = False
+        self.air_time_s[ids] = 0.0
+        for sums in self._metric_sums.values():
+            sums[ids] = 0.0
         self.state = self.sim.state()
 
     def _push(self) -> None:
@@ -212,11 +232,25 @@ class TaskEnv:
         offset = np.minimum((u * (2 * jitter + 1)).astype(np.int64), 2 * jitter) - jitter
         return np.maximum(1, self.robot.decimation + offset)
 
-    def _saturated(self, command: np.ndarray) -> np.ndarray:
-        """(N, A) whether the actuator torque for this command, at the current state, is at its limit."""
+    def _demand(self, command: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, A) the actuator torque this command asks for at the current state, and its limit."""
         p = self.sim.params
         demand = actuator_demand(self.robot, p, command, self.state.joint_pos, self.state.joint_vel)
-        return np.abs(demand) >= p.torque_limit(self.robot)
+        return demand, p.torque_limit(self.robot)
+
+    def _legged_signals(self, torque: np.ndarray, prev_joint_vel: np.ndarray, prev_action: np.ndarray) -> LeggedSignals:
+        """Foot contacts after a step and legged_gym's air-time clock (``LeggedSignals``)."""
+        contacts = self.sim.foot_contacts()
+        self.air_time_s += self.robot.control_dt_s
+        first_contact = contacts.in_contact & (self.air_time_s > self.robot.control_dt_s)
+        air_time = self.air_time_s.copy()
+        self.air_time_s[contacts.in_contact] = 0.0
+        return LeggedSignals(contacts, first_contact, air_time, prev_joint_vel, prev_action, torque)
+
+    def _episode_means(self, ids: np.ndarray) -> dict[str, np.ndarray]:
+        """Per metric: the mean over each of these environments' episode steps."""
+        length = np.maximum(self.step_count[ids], 1)
+        return {name: sums[ids] / length for name, sums in self._metric_sums.items()}
 
     def step(self, action: np.ndarray) -> StepResult:
         action = np.clip(np.asarray(action, dtype=np.float64), -self.contract.action_clip, self.contract.action_clip)
@@ -227,7 +261,9 @@ class TaskEnv:
         if self._pushes:
             self._push()
         command = self.contract.command(delayed)
-        self.saturated = self._saturated(command)
+        demand, limit = self._demand(command)
+        self.saturated = np.abs(demand) >= limit
+        prev_joint_vel, prev_action = self.state.joint_vel, self.last_action
         self.sim.step(command, self._substeps())
         self.state = self.sim.state()
         diverged = (
@@ -242,22 +278,32 @@ class TaskEnv:
                 np.nan_to_num(self.state.joint_vel, posinf=0.0, neginf=0.0) * ~diverged[:, None],
                 _finite_base(self.state.base),
             )
+        if self._legged:
+            self.legged = self._legged_signals(np.clip(demand, -limit, limit), prev_joint_vel, prev_action)
         self.last_action = action
         ctx = self._ctx()
         reward = np.where(diverged, 0.0, self.task.reward(ctx, action))
         failed = self.task.failed(ctx) | diverged
+        for name, value in self.task.step_metrics(ctx, action).items():
+            self._metric_sums[name] += value
         self.step_count += 1
         self.episode_return += reward
         inside = self.task.in_success(ctx) & ~failed
         self.success_run = np.where(inside, self.success_run + 1, 0)
         time_out = (self.step_count >= self.task.episode_steps) & ~failed
+        done = failed | time_out
+        ids = np.flatnonzero(done)
+        means = self._episode_means(ids)
         if self.task.success_mode == "any":
             self.succeeded |= inside
             success = self.succeeded
+        elif self.task.success_mode == "mean":
+            success = np.zeros(self.n, dtype=bool)
+            if len(ids):
+                success[ids] = self.task.episode_success(means)
+            success &= time_out
         else:
             success = time_out & (self.success_run >= self.task.success_window_steps)
-        done = failed | time_out
-        ids = np.flatnonzero(done)
         reached = self.state.joint_pos.copy()
         episodes = {
             "env": ids,
@@ -265,6 +311,7 @@ class TaskEnv:
             "length": self.step_count[ids].copy(),
             "success": (success & ~failed)[ids].copy(),
             "diverged": diverged[ids].copy(),
+            **{f"metric/{name}": value for name, value in means.items()},
         }
         self.reset(ids)
         obs, privileged = self.observe()

@@ -47,6 +47,9 @@ class ContractError(ValueError):
     """A policy contract that does not match, or cannot be read; the message names the mismatch."""
 
 
+UNBOUNDED = (-math.inf, math.inf)
+
+
 @dataclass(frozen=True)
 class ObsTerm:
     name: str
@@ -55,6 +58,13 @@ class ObsTerm:
     """Multiplies the raw value (per element), so the network sees O(1) inputs."""
     noise_std: tuple[float, ...]
     """Sensor noise in raw units at DR obs_noise_scale 1 (per element)."""
+    clip: tuple[float, float] = UNBOUNDED
+    """(lower, upper) bounds in raw units, applied after noise and bias and before the scale (Isaac
+    Lab's order). Unbounded for this pipeline's own policies, and then absent from policy.json."""
+    order: tuple[int, ...] = ()
+    """The elements of the task's raw term this term takes, in the policy's order: a contract written
+    for another joint order (``pipeline.external_policy``). () takes the raw term as it is (this
+    pipeline's own policies: the identity, absent from policy.json)."""
 
 
 MEMORY_KINDS = ("none", "history", "gru", "lstm")
@@ -211,6 +221,11 @@ class PolicyContract:
     memory: Memory = field(default=NO_MEMORY)
     """What the policy carries between control steps (the policy's, not the task's: a task's
     contract has none, and the train stage sets it from ``[policy] memory``)."""
+    action_order: tuple[int, ...] = ()
+    """Per policy action, the index in ``actuated`` of the joint it drives: the policy's joint order
+    where it differs from the robot's (``pipeline.external_policy``). () is the identity (this
+    pipeline's own policies, absent from policy.json). ``action_scale``, ``action_offset`` and
+    ``target_limits`` always follow ``actuated``."""
 
     @property
     def obs_dim(self) -> int:
@@ -242,15 +257,30 @@ class PolicyContract:
         missing = [t.name for t in self.observation if t.name not in terms]
         if missing:
             raise ContractError(f"observation terms missing: {', '.join(missing)}")
-        raw = np.concatenate([terms[t.name].reshape(-1, t.size) for t in self.observation], axis=1)
+        # The joint reordering of a contract written for another joint order happens here (term
+        # ``order``) and in ``command`` (``action_order``), nowhere else; () is the identity.
+        raw = np.concatenate(
+            [
+                terms[t.name].reshape(len(terms[t.name]), -1)[:, t.order]
+                if t.order
+                else terms[t.name].reshape(-1, t.size)
+                for t in self.observation
+            ],
+            axis=1,
+        )
         if perturbation is not None:
             raw = raw + perturbation
+        if any(t.clip != UNBOUNDED for t in self.observation):
+            lower, upper = (np.concatenate([np.full(t.size, t.clip[k]) for t in self.observation]) for k in (0, 1))
+            raw = np.clip(raw, lower, upper)
         return raw * self.scale()
 
     def command(self, action: np.ndarray) -> np.ndarray:
-        """(N, A) commands for (N, A) actions: offset + scale * clip(action), PD targets clipped to
-        ``target_limits``."""
+        """(N, A) commands, in ``actuated`` order, for (N, A) actions in the policy's order (see
+        ``action_order``): offset + scale * clip(action), PD targets clipped to ``target_limits``."""
         clipped = np.clip(action, -self.action_clip, self.action_clip)
+        if self.action_order:
+            clipped = clipped[:, np.argsort(self.action_order)]
         command = np.asarray(self.action_offset) + np.asarray(self.action_scale) * clipped
         if self.target_limits:
             lower, upper = np.asarray(self.target_limits, dtype=np.float64).T
@@ -284,6 +314,19 @@ class PolicyContract:
         data["obs_dim"] = self.obs_dim
         # JSON has no infinity: an unlimited side is null.
         data["target_limits"] = [[v if math.isfinite(v) else None for v in pair] for pair in self.target_limits]
+        # Joint order and term bounds (external contracts) only where set: our own policy.json is
+        # byte for byte what it was before they existed.
+        if not self.action_order:
+            del data["action_order"]
+        if not math.isfinite(self.action_clip):
+            data["action_clip"] = None
+        for term in data["observation"]:
+            if term["clip"] == UNBOUNDED:
+                del term["clip"]
+            else:
+                term["clip"] = [v if math.isfinite(v) else None for v in term["clip"]]
+            if not term["order"]:
+                del term["order"]
         if self.memory != NO_MEMORY:
             data["memory"] = self.memory.to_dict(self.obs_dim)
         return json.dumps(data, indent=2, allow_nan=False)
@@ -313,11 +356,21 @@ class PolicyContract:
             obs_dim = data.pop("obs_dim")
             data.pop("version")
             data["observation"] = tuple(
-                ObsTerm(t["name"], int(t["size"]), tuple(t["scale"]), tuple(t["noise_std"]))
+                ObsTerm(
+                    t["name"],
+                    int(t["size"]),
+                    tuple(t["scale"]),
+                    tuple(t["noise_std"]),
+                    _limit_pair(t.get("clip", (None, None))),
+                    tuple(int(i) for i in t.get("order", ())),
+                )
                 for t in data["observation"]
             )
             for key in ("joint_names", "actuated", "default_pose", "action_scale", "action_offset"):
                 data[key] = tuple(data[key])
+            data["action_order"] = tuple(int(i) for i in data.get("action_order", ()))
+            if data.get("action_clip", 0.0) is None:
+                data["action_clip"] = math.inf
             data["target_limits"] = tuple(_limit_pair(pair) for pair in data["target_limits"])
             contract = cls(**data)
         except (KeyError, TypeError, ValueError) as exc:
@@ -334,9 +387,14 @@ class PolicyContract:
     @classmethod
     def load(cls, path: Path) -> PolicyContract:
         try:
-            return cls.from_json(path.read_text(), str(path))
+            text = path.read_text(encoding="utf-8")
         except FileNotFoundError:
             raise ContractError(f"{path}: no such policy contract") from None
+        except UnicodeDecodeError as exc:  # a ValueError, but no ContractError: would be a traceback
+            raise ContractError(f"{path}: not a policy contract (not UTF-8 text: {exc.reason})") from None
+        except OSError as exc:  # a folder, unreadable
+            raise ContractError(f"{path}: cannot read the policy contract ({exc.strerror})") from None
+        return cls.from_json(text, str(path))
 
 
 def _limit_pair(pair) -> tuple[float, float]:

@@ -32,13 +32,16 @@ def run_episodes(
 
     Returns per episode: return, length, success, diverged, termination (one of TERMINATIONS),
     torque_saturation (fraction of control steps with an actuator at its limit), action_smoothness
-    (mean |a_t - a_t-1|); with ``record``, also start (JointState), joint_pos (T, N, J), actions
+    (mean |a_t - a_t-1|), and the episode mean of each of the task's ``metric_names`` as
+    ``metric/<name>``; with ``record``, also start (JointState), joint_pos (T, N, J), actions
     (T, N, A) and reward (T, N), each at the state a step reached. Steps past an episode's length
     belong to the next episode of that environment (it resets itself); cut them at ``length``.
     """
     env = TaskEnv(task, sim, randomization, seed, loop)
     n = env.n
     out = {key: np.zeros(n, dtype=dtype) for key, dtype in _EPISODE_FIELDS.items()}
+    metrics = tuple(f"metric/{name}" for name in task.metric_names)
+    out |= {key: np.zeros(n) for key in metrics}
     saturated = np.zeros(n)
     smoothness = np.zeros(n)
     finished = np.zeros(n, dtype=bool)
@@ -62,7 +65,7 @@ def run_episodes(
             rewards.append(result.reward.copy())
         ids = result.episodes["env"]
         first = ~finished[ids]
-        for key in ("return", "length", "success", "diverged"):
+        for key in ("return", "length", "success", "diverged", *metrics):
             out[key][ids[first]] = result.episodes[key][first]
         out["failed"][ids[first]] = result.terminated[ids[first]]
         finished[ids] = True

@@ -288,7 +288,9 @@ PROFILES: dict[str, RealityProfile] = {
             viscous_damping=0.03,
             armature_error=0.003,
             torque_limit_scale=0.9,
-            torque_speed_limit=2.0,
+            # A motor's no-load speed sits 10-30 % above its rated speed; 2x (before) let the
+            # Panda's wrist run at 1.7x its URDF limit under a constant target.
+            torque_speed_limit=1.25,
             pd_gain_error=-0.1,
             motor_time_constant_s=0.01,
             ground_friction_error=-0.25,

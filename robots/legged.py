@@ -49,9 +49,11 @@ def legged_from_urdf(
     srdf: str | Path | None = None,
     kp: float = DEFAULT_KP,
     kd: float = DEFAULT_KD,
+    repair: bool = False,
 ) -> Robot:
-    """A floating-base, PD-actuated robot from a URDF; see the module docstring for the defaults."""
-    urdf = load_urdf(path)
+    """A floating-base, PD-actuated robot from a URDF; see the module docstring for the defaults.
+    ``repair``: replace defective inertias instead of refusing them (robots.repair)."""
+    urdf = load_urdf(path, repair)
     joints = tuple(j.name for j in urdf.movable_joints)
     meta: dict = {
         "base": {"floating": True},

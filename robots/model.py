@@ -3,6 +3,11 @@
 Metadata is data (``robot.toml`` beside the URDF): actuated joints by name, the actuator model
 (joint torque, or PD with kp/kd computed at the physics rate), torque limits, default pose,
 physics timestep and control decimation. A user's own URDF gets documented defaults.
+
+Mimic joints (URDF ``<mimic>``) are derived coordinates, not part of the canonical state: ``joint_names``
+holds the joints they follow, never them; they take no command and no pose (``Robot.mimic_joints``).
+``[locked_joints]`` (joint = position, rad or m) freezes joints in the URDF layer
+(``robots.urdf.lock_joints``): they become fixed joints there, before anything else reads the URDF.
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from robots.tomlfile import read_toml
-from robots.urdf import RobotError, UrdfJoint, UrdfModel, floating_at, load_urdf
+from robots.urdf import RobotError, UrdfJoint, UrdfModel, floating_at, load_urdf, lock_joints
 
 ACTUATOR_KINDS = ("torque", "pd")
 DEFAULT_TIMESTEP_S = 0.002
@@ -33,6 +38,20 @@ class Foot:
     centre_m: tuple[float, float, float]
     """Sphere centre in the link frame."""
     radius_m: float
+
+
+@dataclass(frozen=True)
+class ReachSpec:
+    """What a reach task needs of a fixed-base arm: robot.toml's ``[reach]`` table."""
+
+    link: str
+    """The end-effector link brought to the target (a link moved by the joints)."""
+    point_m: tuple[float, float, float]
+    """The reaching point in that link's frame (a tool-centre offset; default the link origin)."""
+    workspace_low_m: tuple[float, float, float]
+    """Lower corner of the target box, world (= base) frame; targets are drawn uniformly in the box."""
+    workspace_high_m: tuple[float, float, float]
+    """Upper corner of the target box; above workspace_low_m on every axis."""
 
 
 @dataclass(frozen=True)
@@ -66,6 +85,8 @@ class Robot:
     """Contact points against the ground, in robot.toml order; only floating-base robots have them."""
     ground_friction: float = DEFAULT_GROUND_FRICTION
     """Nominal Coulomb coefficient between the feet and the ground."""
+    reach: ReachSpec | None = None
+    """The reach task's end effector and workspace (robot.toml ``[reach]``); None: no reach task."""
 
     @property
     def base_link(self) -> str:
@@ -91,6 +112,32 @@ class Robot:
     def joints(self) -> tuple[UrdfJoint, ...]:
         by_name = {j.name: j for j in self.urdf.movable_joints}
         return tuple(by_name[n] for n in self.joint_names)
+
+    @property
+    def mimic_joints(self) -> tuple[UrdfJoint, ...]:
+        """Joints that follow a joint of ``joint_names`` through a URDF <mimic>: derived coordinates,
+        q = multiplier * q_ref + offset, outside the canonical state (every backend keeps the relation)."""
+        return self.urdf.mimic_joints
+
+    def mimic_positions(self, joint_pos: np.ndarray) -> np.ndarray:
+        """(N, M) positions of ``mimic_joints`` that the relation gives for canonical positions (N, J)
+        (velocities: the same with offset 0, ``mimic_velocities``)."""
+        ref, mult, offset = self._mimic_map()
+        return np.asarray(joint_pos)[:, ref] * mult + offset
+
+    def mimic_velocities(self, joint_vel: np.ndarray) -> np.ndarray:
+        """(N, M) velocities of ``mimic_joints`` for canonical velocities (N, J)."""
+        ref, mult, _ = self._mimic_map()
+        return np.asarray(joint_vel)[:, ref] * mult
+
+    def _mimic_map(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per mimic joint: the canonical index of the joint it follows, its multiplier and offset."""
+        mimics = [j.mimic for j in self.mimic_joints]
+        return (
+            np.array([self.joint_names.index(m.joint) for m in mimics], dtype=np.int64),
+            np.array([m.multiplier for m in mimics], dtype=float),
+            np.array([m.offset for m in mimics], dtype=float),
+        )
 
     @property
     def link_names(self) -> tuple[str, ...]:
@@ -149,6 +196,9 @@ _META_KEYS = {
     "base",
     "feet",
     "ground",
+    "reach",
+    "repair_inertia",
+    "locked_joints",
 }
 _ACTUATOR_KEYS = {"kind", "joints", "kp", "kd", "torque_limit"}
 
@@ -156,6 +206,8 @@ _ACTUATOR_KEYS = {"kind", "joints", "kp", "kd", "torque_limit"}
 def build_robot(urdf: UrdfModel, meta: dict, where: str) -> Robot:
     """Combine a parsed URDF with a metadata table (already read from TOML), strictly."""
     actuator = _check_keys(meta, where)
+    urdf = lock_joints(urdf, meta.get("locked_joints", {}), where)
+    _check_mimics(urdf, meta, where)
     floating, feet, friction = _legged(urdf, meta, where)
     if floating:
         urdf = floating_at(urdf, tuple(f.link for f in feet))
@@ -181,6 +233,7 @@ def build_robot(urdf: UrdfModel, meta: dict, where: str) -> Robot:
         floating_base=floating,
         feet=feet,
         ground_friction=friction,
+        reach=_reach(urdf, meta, floating, where),
     )
 
 
@@ -220,6 +273,76 @@ def _legged(urdf: UrdfModel, meta: dict, where: str) -> tuple[bool, tuple[Foot, 
         )
     feet = tuple(Foot(n, *urdf.collision_spheres[n]) for n in links)
     return True, feet, float(friction)
+
+
+_REACH_KEYS = {"link", "point_m", "workspace_low_m", "workspace_high_m"}
+
+
+def _reach(urdf: UrdfModel, meta: dict, floating: bool, where: str) -> ReachSpec | None:
+    """The ``[reach]`` table, strictly: a link the joints move, an optional point on it, a target box."""
+    table = meta.get("reach")
+    if table is None:
+        return None
+    if not isinstance(table, dict) or set(table) - _REACH_KEYS or "link" not in table:
+        raise RobotError(f"{where}: [reach] takes link (required), point_m, workspace_low_m, workspace_high_m")
+    if floating:
+        raise RobotError(f"{where}: [reach] needs a fixed base (the target box is in the world frame)")
+    moved = {j.child for j in urdf.joints if j.type != "fixed"}
+    children: dict[str, list[str]] = {}
+    for j in urdf.joints:
+        children.setdefault(j.parent, []).append(j.child)
+    stack = list(moved)
+    while stack:  # links fixed to a moving link move too
+        for child in children.get(stack.pop(), []):
+            if child not in moved:
+                moved.add(child)
+                stack.append(child)
+    link = table["link"]
+    links = {urdf.root_link, *(j.child for j in urdf.joints)}
+    if link not in links:
+        raise RobotError(f"{where}: reach.link names unknown link {link!r}")
+    if link not in moved:
+        raise RobotError(f"{where}: reach.link {link!r} is not moved by any joint")
+    point = _vector3(table.get("point_m", [0.0, 0.0, 0.0]), "reach.point_m", where)
+    if "workspace_low_m" not in table or "workspace_high_m" not in table:
+        raise RobotError(f"{where}: [reach] needs workspace_low_m and workspace_high_m (the target box, m)")
+    low = _vector3(table["workspace_low_m"], "reach.workspace_low_m", where)
+    high = _vector3(table["workspace_high_m"], "reach.workspace_high_m", where)
+    if not all(lo < hi for lo, hi in zip(low, high, strict=True)):
+        raise RobotError(
+            f"{where}: reach.workspace_low_m {list(low)} must be below workspace_high_m {list(high)} on every axis"
+        )
+    return ReachSpec(link, point, low, high)
+
+
+def _vector3(value: object, key: str, where: str) -> tuple[float, float, float]:
+    ok = isinstance(value, list) and len(value) == 3
+    ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+    if not ok:
+        raise RobotError(f"{where}: {key} must be a list of 3 finite numbers (m), got {value!r}")
+    return tuple(float(v) for v in value)
+
+
+def _check_mimics(urdf: UrdfModel, meta: dict, where: str) -> None:
+    """Mimic joints are derived coordinates (``UrdfJoint.mimic``): not in ``joint_names``, never actuated,
+    given no pose; naming one is one line that says whom it follows. No floating base with them yet (the
+    floating-base step of the Pinocchio backend has no mimic path)."""
+    mimics = {j.name: j.mimic.joint for j in urdf.mimic_joints}
+    if not mimics:
+        return
+    actuator = meta.get("actuator", {})
+    tables = {"actuator.joints": actuator.get("joints", [])}
+    tables.update({f"actuator.{k}": actuator.get(k, {}) for k in ("kp", "kd", "torque_limit")})
+    tables["default_pose"] = meta.get("default_pose", {})
+    for key, names in tables.items():
+        for name in names if isinstance(names, (list, dict)) else ():
+            if name in mimics:
+                raise RobotError(
+                    f"{where}: {key} names '{name}', a mimic of '{mimics[name]}': it follows that joint and "
+                    "takes no command or pose of its own"
+                )
+    if meta.get("base", {}).get("floating", urdf.floating_root) is True:
+        raise RobotError(f"{where}: mimic joints ({', '.join(mimics)}) on a floating-base robot are not supported")
 
 
 def _check_keys(meta: dict, where: str) -> dict:
@@ -323,15 +446,28 @@ def _timing(meta: dict, where: str) -> tuple[float | int, int]:
     return timestep, decimation
 
 
-def load_robot_dir(folder: Path) -> Robot:
-    """The robot in a registry folder: its robot.toml and the URDF it names (default <folder>.urdf)."""
+def load_robot_dir(folder: Path, urdf: Path | None = None) -> Robot:
+    """The robot in a registry folder: its robot.toml and the URDF it names (default <folder>.urdf),
+    or ``urdf`` when given (a policy folder's copy, robot.urdf, whatever robot.toml names)."""
     meta_path = folder / "robot.toml"
     meta = read_toml(meta_path, RobotError, missing="missing robot metadata")
-    urdf = load_urdf(folder / meta.get("urdf", f"{folder.name}.urdf"))
+    repair = repair_inertia(meta, str(meta_path))
+    urdf = load_urdf(urdf if urdf is not None else folder / meta.get("urdf", f"{folder.name}.urdf"), repair)
     return build_robot(urdf, meta, str(meta_path))
 
 
-def robot_from_urdf(path: str | Path, meta: dict | None = None) -> Robot:
-    """A user's URDF: every movable joint torque-actuated at its URDF effort limit, unless meta says otherwise."""
-    urdf = load_urdf(path)
+def repair_inertia(meta: dict, where: str) -> bool:
+    """robot.toml's ``repair_inertia``: replace the URDF's defective inertias (robots.repair) instead of
+    refusing the URDF; false by default."""
+    value = meta.get("repair_inertia", False)
+    if not isinstance(value, bool):
+        raise RobotError(f"{where}: repair_inertia must be true or false, got {value!r}")
+    return value
+
+
+def robot_from_urdf(path: str | Path, meta: dict | None = None, repair: bool = False) -> Robot:
+    """A user's URDF: every movable joint torque-actuated at its URDF effort limit, unless meta says otherwise.
+
+    ``repair`` (or meta's ``repair_inertia``): replace defective inertias instead of refusing them."""
+    urdf = load_urdf(path, repair or repair_inertia(meta or {}, str(path)))
     return build_robot(urdf, meta or {}, str(path))

@@ -15,16 +15,24 @@ import math
 import os
 import sys
 import xml.etree.ElementTree as ET
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from robots.geometry import MOVABLE_JOINT_TYPES, parse_numbers, rpy_to_matrix
+from robots.geometry import MOVABLE_JOINT_TYPES, axis_angle_matrices, parse_numbers, rpy_to_matrix
+from robots.repair import inertia_defect, replacement_inertia
 
+MIMIC_JOINT_TYPES = ("revolute", "prismatic")
+"""Joint types that can mimic or be mimicked (one configuration entry in every engine)."""
 MASSLESS_KG = 1e-6
 """At or below this, a link whose inertia entries are no larger is a massless frame (exporters write
 0 or 1e-9; Unitree's dummy ``base`` link writes 1e-6 for the mass and every inertia entry)."""
+
+
+MAX_URDF_BYTES = 32 * 2**20
+"""Larger files are refused unread (the largest URDF of example-robot-data is 130 kB)."""
 
 
 class RobotError(ValueError):
@@ -44,6 +52,16 @@ class LinkInertial:
 
 
 @dataclass(frozen=True)
+class Mimic:
+    """A URDF ``<mimic>``: the joint's position is ``multiplier * q(joint) + offset`` (rad or m)."""
+
+    joint: str
+    """The joint it follows: a movable, non-mimic joint (a coordinate of the robot)."""
+    multiplier: float
+    offset: float
+
+
+@dataclass(frozen=True)
 class UrdfJoint:
     name: str
     type: str
@@ -60,6 +78,9 @@ class UrdfJoint:
     """Viscous damping from <dynamics>, N·m·s/rad or N·s/m."""
     friction: float
     """Coulomb friction from <dynamics>, N·m or N."""
+    mimic: Mimic | None = None
+    """Set on a mimic joint: a derived coordinate, not a degree of freedom (see ``_resolve_mimics``); its
+    limits, damping and friction are folded into the joint it follows, so its own are unlimited and 0."""
 
 
 @dataclass(frozen=True)
@@ -85,7 +106,13 @@ class UrdfModel:
 
     @property
     def movable_joints(self) -> tuple[UrdfJoint, ...]:
-        return tuple(j for j in self.joints if j.type in MOVABLE_JOINT_TYPES)
+        """The robot's coordinates: movable joints that are no mimic (mimic joints follow one of these)."""
+        return tuple(j for j in self.joints if j.type in MOVABLE_JOINT_TYPES and j.mimic is None)
+
+    @property
+    def mimic_joints(self) -> tuple[UrdfJoint, ...]:
+        """Joints that follow another through a URDF ``<mimic>``, in document order."""
+        return tuple(j for j in self.joints if j.mimic is not None)
 
 
 def _floats(text: str | None, n: int, default: float, what: str) -> tuple[float, ...]:
@@ -106,7 +133,15 @@ def _attr_float(elem: ET.Element | None, key: str, default: float, what: str) ->
     return _floats(elem.get(key), 1, default, f"{what} {key}")[0]
 
 
-def _parse_inertial(link: ET.Element, where: str) -> LinkInertial | None:
+Repair = Callable[[ET.Element, float, str], np.ndarray]
+"""Given a link, its mass and its inertia's defect in words: the replacement inertia about the COM in link
+axes (see :func:`_repairer`)."""
+REPAIR_HINT = " (--repair, or repair_inertia = true in robot.toml, replaces it with a solid box or sphere of its mass)"
+
+
+def _parse_inertial(link: ET.Element, where: str, repair: Repair | None = None) -> LinkInertial | None:
+    """The link's inertial, None for a massless frame. A defective inertia (not a rigid body's) is an
+    error, or with ``repair`` replaced, in the physics URDF too."""
     inertial = link.find("inertial")
     if inertial is None:
         return None
@@ -128,18 +163,9 @@ def _parse_inertial(link: ET.Element, where: str) -> LinkInertial | None:
     if mass <= 0.0:
         raise RobotError(f"{where}: link '{name}' has non-positive mass {mass:g} kg")
     origin = inertial.find("origin")
-    xyz = _floats(
-        origin.get("xyz") if origin is not None else None,
-        3,
-        0.0,
-        f"{where}: link '{name}' inertial xyz",
-    )
-    rpy = _floats(
-        origin.get("rpy") if origin is not None else None,
-        3,
-        0.0,
-        f"{where}: link '{name}' inertial rpy",
-    )
+    pose = {k: origin.get(k) if origin is not None else None for k in ("xyz", "rpy")}
+    xyz = _floats(pose["xyz"], 3, 0.0, f"{where}: link '{name}' inertial xyz")
+    rpy = _floats(pose["rpy"], 3, 0.0, f"{where}: link '{name}' inertial rpy")
     inertia = np.array(
         [
             [comp["ixx"], comp["ixy"], comp["ixz"]],
@@ -147,9 +173,15 @@ def _parse_inertial(link: ET.Element, where: str) -> LinkInertial | None:
             [comp["ixz"], comp["iyz"], comp["izz"]],
         ]
     )
-    _check_inertia(inertia, f"{where}: link '{name}'")
-    rot = rpy_to_matrix(rpy)
-    inertia_link_axes = rot @ inertia @ rot.T
+    defect = inertia_defect(inertia)
+    if defect is None:
+        rot = rpy_to_matrix(rpy)
+        inertia_link_axes = rot @ inertia @ rot.T
+    elif repair is None:
+        raise RobotError(f"{where}: link '{name}': {defect}{REPAIR_HINT}")
+    else:
+        inertia_link_axes = repair(link, mass, defect)
+        _write_inertia(inertial, inertia_link_axes)
     return LinkInertial(
         name,
         mass,
@@ -158,57 +190,125 @@ def _parse_inertial(link: ET.Element, where: str) -> LinkInertial | None:
     )
 
 
-def _check_inertia(inertia: np.ndarray, what: str) -> None:
-    """Physically realisable: positive definite and principal moments obey the triangle inequality."""
-    eig = np.linalg.eigvalsh(inertia)
-    if eig[0] <= 0.0:
-        raise RobotError(
-            f"{what}: inertia is not positive definite (principal moments {np.array2string(eig, precision=4)})"
-        )
-    a, b, c = eig
-    tol = 1e-9 * c
-    if a + b < c - tol:
-        raise RobotError(
-            f"{what}: inertia violates the triangle inequality (principal moments {np.array2string(eig, precision=4)}: "
-            f"{a:.4g} + {b:.4g} < {c:.4g})"
-        )
+def _write_inertia(inertial: ET.Element, inertia_link_axes: np.ndarray) -> None:
+    """Rewrite an <inertial> to hold ``inertia_link_axes``: its origin keeps the COM, loses its rotation."""
+    origin = inertial.find("origin")
+    if origin is not None:
+        origin.set("rpy", "0 0 0")
+    ie = inertial.find("inertia")
+    entries = {"ixx": (0, 0), "ixy": (0, 1), "ixz": (0, 2), "iyy": (1, 1), "iyz": (1, 2), "izz": (2, 2)}
+    for key, index in entries.items():
+        ie.set(key, repr(float(inertia_link_axes[index])))
 
 
-def _package_roots(urdf_dir: Path) -> list[Path]:
-    roots = [Path(p) for p in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if p]
-    roots += [urdf_dir, *urdf_dir.parents]
+def _repairer(root: ET.Element, where: str, urdf_dir: Path, notes: list[str]) -> Repair:
+    """The Repair of ``--repair`` (robots.repair: a solid of the link's mass sized from its collision
+    geometry, else from its child joints' offsets); each replacement is added to ``notes``."""
+    offsets: dict[str, list[tuple[float, ...]]] = {}
+
+    def child_offsets(link_name: str) -> list[tuple[float, ...]]:
+        if not offsets:  # read on first use: joint origins are not otherwise parsed
+            for je in root.findall("joint"):
+                parent, origin = je.find("parent"), je.find("origin")
+                xyz = origin.get("xyz") if origin is not None else None
+                what = f"{where}: joint '{je.get('name')}' origin xyz"
+                parent_name = parent.get("link") if parent is not None else ""
+                offsets.setdefault(parent_name, []).append(_floats(xyz, 3, 0.0, what))
+        return offsets.get(link_name, [])
+
+    def repair(link: ET.Element, mass_kg: float, defect: str) -> np.ndarray:
+        name = link.get("name")
+        inertia, solid = replacement_inertia(
+            link, mass_kg, child_offsets(name), lambda filename: _mesh_file(filename, urdf_dir, where, name)
+        )
+        notes.append(f"link '{name}': {defect}; replaced by a {solid}, same mass {mass_kg:g} kg and COM (--repair)")
+        return inertia
+
+    return repair
+
+
+def _package_roots(pkg: str, urdf_dir: Path) -> list[Path]:
+    """The folders that may be package ``pkg``, in search order."""
+    roots = []
+    for entry in (Path(p) for p in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if p):
+        roots += [entry / pkg, *([entry] if entry.name == pkg else [])]
+    for folder in (urdf_dir, *urdf_dir.parents):
+        if folder.name == pkg:
+            roots.append(folder)  # the package the URDF is in
+        elif _is_file(folder / pkg / "package.xml"):
+            roots.append(folder / pkg)  # a ROS package beside it (a workspace), never any folder named pkg
     # The example-robot-data wheel (a dependency) installs its packages under cmeel.prefix/share,
     # where the shipped Go1's package://example-robot-data/... visual meshes live.
-    roots += [Path(p) / "cmeel.prefix" / "share" for p in sys.path if p.endswith("site-packages")]
+    roots += [Path(p) / "cmeel.prefix" / "share" / pkg for p in sys.path if p.endswith("site-packages")]
     return roots
 
 
+def _own_roots(urdf_dir: Path) -> list[Path]:
+    """Where a relative or file:// mesh may be: the URDF's folder, and the ROS package holding it
+    (the nearest folder above with a package.xml), for the common ``urdf/`` beside ``meshes/``."""
+    above = [f for f in urdf_dir.parents if _is_file(f / "package.xml")][:1]
+    return [urdf_dir, *above]
+
+
+def _is_file(path: Path) -> bool:
+    try:
+        return path.is_file()
+    except (OSError, ValueError):  # a name too long for the file system, or with a NUL byte
+        return False
+
+
+def _found_inside(candidate: Path, root: Path, filename: str) -> Path | None:
+    """``candidate`` resolved when it is a file, None when not; RobotError when it resolves (through a
+    symbolic link) outside ``root``."""
+    if not _is_file(candidate):
+        return None
+    resolved, root = candidate.resolve(), root.resolve()
+    if not resolved.is_relative_to(root):
+        raise RobotError(f"{filename!r} resolves to {resolved}, outside {root}")
+    return resolved
+
+
 def resolve_mesh_path(filename: str, urdf_dir: Path) -> Path | None:
-    """Resolve package://pkg/rel, file://abs or a relative path; None when not found."""
+    """The file a URDF's mesh (or texture) names: package://pkg/rel, file:///abs or a path relative to
+    the URDF's folder; None when it is not found.
+
+    A URDF is untrusted input, and nothing is read outside the paths it was given: a package:// path
+    must stay inside the package's folder (a plain package name, no ``..`` above it, no symbolic link
+    out of it); a relative or file:// path inside :func:`_own_roots`. Anything else is a RobotError
+    naming the path (the caller adds the link).
+    """
     if filename.startswith("package://"):
         pkg, _, rel = filename[len("package://") :].partition("/")
-        for root in _package_roots(urdf_dir):
-            for candidate in (
-                root / pkg / rel,
-                root / rel if root.name == pkg else None,
-            ):
-                if candidate is not None and candidate.is_file():
-                    return candidate.resolve()
+        normal = os.path.normpath(rel) if rel else ""
+        if pkg in ("", ".", "..") or not rel or normal == ".." or normal.startswith(("../", "/")):
+            raise RobotError(f"{filename!r} escapes package '{pkg}'")
+        for root in _package_roots(pkg, urdf_dir):
+            found = _found_inside(root / rel, root, filename)
+            if found is not None:
+                return found
         return None
-    if filename.startswith("file://"):
-        path = Path(filename[len("file://") :])
-    else:
-        path = Path(filename)
-        if not path.is_absolute():
-            path = urdf_dir / path
-    return path.resolve() if path.is_file() else None
+    path = Path(filename.removeprefix("file://"))
+    path = Path(os.path.normpath(path if path.is_absolute() else urdf_dir / path))
+    for root in _own_roots(urdf_dir):
+        if path.is_relative_to(Path(os.path.normpath(root))):
+            return _found_inside(path, root, filename)
+    raise RobotError(f"{filename!r} is outside the URDF's folder {urdf_dir} (and its package)")
 
 
-def parse_urdf(text: str, path: Path | None = None) -> UrdfModel:
+def _mesh_file(filename: str, urdf_dir: Path, where: str, link: str) -> Path | None:
+    """:func:`resolve_mesh_path`, its error naming the URDF and the link."""
+    try:
+        return resolve_mesh_path(filename, urdf_dir)
+    except RobotError as exc:
+        raise RobotError(f"{where}: link '{link}': mesh {exc}") from None
+
+
+def parse_urdf(text: str, path: Path | None = None, repair: bool = False) -> UrdfModel:
     """Parse and validate URDF text; raise RobotError with one readable line on bad input.
 
-    The element tree is sanitised in place while it is read (meshes, token inertials, Gazebo and
-    transmission tags removed; axes normalised; limits rewritten) and serialised as the physics URDF.
+    The element tree is sanitised in place while it is read (meshes, textures, token inertials, Gazebo
+    and transmission tags removed; axes normalised; limits rewritten) and serialised as the physics
+    URDF. ``repair``: replace defective inertias (:func:`_repairer`) instead of refusing them.
     """
     where = str(path) if path is not None else "URDF"
     try:
@@ -217,11 +317,12 @@ def parse_urdf(text: str, path: Path | None = None) -> UrdfModel:
         raise RobotError(f"{where}: not valid XML ({exc})") from None
     if root.tag != "robot":
         raise RobotError(f"{where}: root element is <{root.tag}>, expected <robot>")
+    _check_tree(root, where)
     urdf_dir = path.parent if path is not None else Path.cwd()
     notes: list[str] = []
     meshes: dict[str, str] = {}
     floating_root = _drop_floating_root(root, where, notes)
-    link_names, inertials = _parse_links(root, where, urdf_dir, notes, meshes)
+    link_names, inertials = _parse_links(root, where, urdf_dir, notes, meshes, repair)
     joints = _parse_joints(root, where, link_names, notes)
     root_link = _find_root(link_names, joints, where)
     spheres = _collision_spheres(root, where)
@@ -241,6 +342,32 @@ def parse_urdf(text: str, path: Path | None = None) -> UrdfModel:
         spheres,
         floating_root,
     )
+
+
+MAX_XML_DEPTH = 64
+"""Elements nested deeper are refused (a URDF needs 5: robot, link, visual, geometry, mesh); Python's
+XML writer recurses, so a deeper file would end in a RecursionError."""
+_GEOMETRY_NUMBERS = {"box": {"size": 3}, "cylinder": {"radius": 1, "length": 1}, "sphere": {"radius": 1}}
+
+
+def _check_tree(root: ET.Element, where: str) -> None:
+    """Untrusted input the rest of the parser does not read, checked once: nesting depth, and the
+    numbers of every <origin> and primitive shape (finite, or MuJoCo and PyBullet load NaN poses)."""
+    stack = [(root, 1)]
+    while stack:
+        elem, depth = stack.pop()
+        if depth > MAX_XML_DEPTH:
+            raise RobotError(f"{where}: elements nested more than {MAX_XML_DEPTH} deep")
+        stack.extend((child, depth + 1) for child in elem)
+    for owner in (*root.findall("joint"), *root.findall("link")):
+        what = f"{where}: {owner.tag} '{owner.get('name')}'"
+        for origin in owner.iter("origin"):
+            for key in ("xyz", "rpy"):
+                _floats(origin.get(key), 3, 0.0, f"{what} origin {key}")
+        for shape in owner.iter():
+            for key, n in _GEOMETRY_NUMBERS.get(shape.tag, {}).items():
+                if shape.get(key) is not None:
+                    _floats(shape.get(key), n, 0.0, f"{what} {shape.tag} {key}")
 
 
 def _drop_floating_root(root: ET.Element, where: str, notes: list[str]) -> bool:
@@ -293,13 +420,15 @@ def _collision_spheres(root: ET.Element, where: str) -> dict[str, tuple[tuple[fl
 
 
 def _parse_links(
-    root: ET.Element, where: str, urdf_dir: Path, notes: list[str], meshes: dict[str, str]
+    root: ET.Element, where: str, urdf_dir: Path, notes: list[str], meshes: dict[str, str], repair: bool = False
 ) -> tuple[list[str], list[LinkInertial]]:
     """Every <link>, in document order: its name (unique) and its inertial, if it carries mass.
 
-    Sanitises the links in place: token inertials of massless frames and mesh shapes are removed
-    (see :func:`_drop_meshes`); each change is added to ``notes``.
+    Sanitises the links in place: token inertials of massless frames, mesh shapes and textures are
+    removed (see :func:`_drop_meshes`), defective inertias replaced when ``repair``; each change is
+    added to ``notes``.
     """
+    repairer = _repairer(root, where, urdf_dir, notes) if repair else None
     link_names: list[str] = []
     inertials: list[LinkInertial] = []
     for link in root.findall("link"):
@@ -309,7 +438,7 @@ def _parse_links(
         if name in link_names:
             raise RobotError(f"{where}: link '{name}' is defined twice")
         link_names.append(name)
-        inertial = _parse_inertial(link, where)
+        inertial = _parse_inertial(link, where, repairer)
         if inertial is not None:
             inertials.append(inertial)
         elif link.find("inertial") is not None:
@@ -317,18 +446,22 @@ def _parse_links(
             # exactly the same massless link (Pinocchio's recomposed inertias skip it).
             link.remove(link.find("inertial"))
             notes.append(f"link '{name}': zero-inertia, near-zero mass inertial treated as a massless frame")
-        _drop_meshes(link, name, urdf_dir, notes, meshes)
+        _drop_meshes(link, name, urdf_dir, notes, meshes, where)
+    _drop_textures(root, where, urdf_dir)
     if not link_names:
         raise RobotError(f"{where}: no <link> elements")
     return link_names, inertials
 
 
-def _drop_meshes(link: ET.Element, name: str, urdf_dir: Path, notes: list[str], meshes: dict[str, str]) -> None:
+def _drop_meshes(
+    link: ET.Element, name: str, urdf_dir: Path, notes: list[str], meshes: dict[str, str], where: str = "URDF"
+) -> None:
     """Remove the link's mesh shapes (visual and collision) from the physics URDF.
 
     Meshes carry no physics here (inertia comes from <inertial> only, contacts are off), and an
     unresolvable ``package://`` path would stop an engine from loading the file. Those found are
-    kept in ``meshes`` for rendering, under '<link>/<visual|collision>/<index among that kind>'.
+    kept in ``meshes`` for rendering, under '<link>/<visual|collision>/<index among that kind>'. A
+    path that escapes the URDF's folder or package is refused (:func:`resolve_mesh_path`).
     """
     dropped = 0
     for kind in ("visual", "collision"):
@@ -336,13 +469,28 @@ def _drop_meshes(link: ET.Element, name: str, urdf_dir: Path, notes: list[str], 
             mesh = shape.find("geometry/mesh")
             if mesh is None:
                 continue
-            resolved = resolve_mesh_path(mesh.get("filename", ""), urdf_dir)
+            resolved = _mesh_file(mesh.get("filename", ""), urdf_dir, where, name)
             if resolved is not None:
                 meshes[f"{name}/{kind}/{index}"] = str(resolved)
             link.remove(shape)
             dropped += 1
     if dropped:
         notes.append(f"link '{name}': dropped {dropped} mesh shape(s) (no physics in fixed-base dynamics)")
+
+
+def _drop_textures(root: ET.Element, where: str, urdf_dir: Path) -> None:
+    """Remove every material's <texture> (they carry no physics, and PyBullet would read the file), each
+    path first checked like a mesh's: a URDF that names a file outside its folder or package is refused."""
+    owners = [(f"material '{m.get('name')}'", m) for m in root.findall("material")]
+    owners += [(f"link '{link.get('name')}'", link) for link in root.findall("link")]
+    for owner, elem in owners:
+        for holder in list(elem.iter()):
+            for texture in holder.findall("texture"):
+                try:
+                    resolve_mesh_path(texture.get("filename", ""), urdf_dir)
+                except RobotError as exc:
+                    raise RobotError(f"{where}: {owner}: texture {exc}") from None
+                holder.remove(texture)
 
 
 def _parse_joints(root: ET.Element, where: str, link_names: list[str], notes: list[str]) -> list[UrdfJoint]:
@@ -356,7 +504,7 @@ def _parse_joints(root: ET.Element, where: str, link_names: list[str], notes: li
         names.add(joint.name)
         children.add(joint.child)
         joints.append(joint)
-    return joints
+    return _resolve_mimics(root, joints, where, notes)
 
 
 def _parse_joint(
@@ -379,8 +527,7 @@ def _parse_joint(
         raise RobotError(f"{what} is floating below the root; only a floating root joint is supported")
     if jtype not in (*MOVABLE_JOINT_TYPES, "fixed"):
         raise RobotError(f"{what} has unknown type {jtype!r}")
-    if je.find("mimic") is not None:
-        raise RobotError(f"{what} uses <mimic>, which the backends cannot express alike")
+    mimic = _parse_mimic(je, jtype, what)
     parent_name, child_name = _joint_links(je, where, name, link_names, children)
     if jtype in MOVABLE_JOINT_TYPES:
         _normalise_axis(je, what)
@@ -390,7 +537,12 @@ def _parse_joint(
     effort = _attr_float(limit, "effort", 0.0, f"{what} limit")
     velocity = _attr_float(limit, "velocity", 0.0, f"{what} limit")
     damping, friction = _joint_dynamics(je, what)
-    jtype, lower, upper = _joint_range(je, jtype, lower, upper, where, name, notes)
+    if mimic is None:
+        jtype, lower, upper = _joint_range(je, jtype, lower, upper, where, name, notes)
+    elif lower > upper:
+        raise RobotError(f"{what} has lower limit {lower:g} above upper limit {upper:g}")
+    elif lower == upper:  # no limits given (the exporters' "0 0"): none to fold into the joint it follows
+        lower, upper = -math.inf, math.inf
     effort_limit = effort if effort > 0 else math.inf
     return UrdfJoint(
         name,
@@ -403,6 +555,7 @@ def _parse_joint(
         velocity,
         damping,
         friction,
+        mimic,
     )
 
 
@@ -471,6 +624,105 @@ def _joint_range(
     return jtype, lower, upper
 
 
+def _parse_mimic(je: ET.Element, jtype: str, what: str) -> Mimic | None:
+    """The joint's ``<mimic>``, checked on its own (``_resolve_mimics`` checks the joint it names)."""
+    elem = je.find("mimic")
+    if elem is None:
+        return None
+    if jtype not in MIMIC_JOINT_TYPES:
+        # Pinocchio's mimic joints need one configuration entry on both sides (a continuous joint has
+        # two, cos and sin), and a fixed joint has nothing to follow with.
+        raise RobotError(f"{what} is {jtype} and uses <mimic>; only revolute and prismatic joints can mimic")
+    ref = elem.get("joint")
+    if not ref:
+        raise RobotError(f"{what} has a <mimic> without joint=...")
+    multiplier = _attr_float(elem, "multiplier", 1.0, f"{what} mimic")
+    offset = _attr_float(elem, "offset", 0.0, f"{what} mimic")
+    if multiplier == 0.0:
+        raise RobotError(f"{what} mimics with multiplier 0 (held at its offset): make it a fixed joint")
+    return Mimic(ref, multiplier, offset)
+
+
+def _resolve_mimics(root: ET.Element, joints: list[UrdfJoint], where: str, notes: list[str]) -> list[UrdfJoint]:
+    """Check each mimic joint against the joint it follows, and fold its limits, damping and friction
+    into that joint, in the tree too.
+
+    Why fold: a mimic joint is a derived coordinate, q = multiplier * q_ref + offset, so in reduced
+    coordinates its limits are limits of q_ref (intersected with q_ref's own), its viscous damping D adds
+    multiplier^2 D to q_ref's and its Coulomb friction F adds |multiplier| F (the same power dissipated).
+    Every engine then has one limit, one damper and one friction level on the coordinate, none on the
+    mimic (MuJoCo's and PyBullet's copies of it would otherwise hold redundant limits against their
+    coupling constraint, and PyBullet's damping and friction, applied per coordinate, would miss it).
+    Re-parsing the rewritten tree changes nothing (the mimic has nothing left to fold).
+    """
+    by_name = {j.name: j for j in joints}
+    elements = {je.get("name"): je for je in root.findall("joint")}
+    for j in joints:
+        if j.mimic is None:
+            continue
+        what = f"{where}: joint '{j.name}'"
+        ref = by_name.get(j.mimic.joint)
+        if ref is None:
+            raise RobotError(f"{what} mimics '{j.mimic.joint}', which is not a joint of this URDF")
+        if ref.name == j.name:
+            raise RobotError(f"{what} mimics itself")
+        if ref.mimic is not None:
+            raise RobotError(
+                f"{what} mimics '{ref.name}', itself a mimic of '{ref.mimic.joint}': mimic chains are not "
+                f"supported (mimic '{ref.mimic.joint}' directly)"
+            )
+        if ref.type not in MIMIC_JOINT_TYPES:
+            raise RobotError(f"{what} mimics '{ref.name}', a {ref.type} joint; only revolute and prismatic ones can be")
+        m, c = j.mimic.multiplier, j.mimic.offset
+        lo, hi = sorted(((j.lower - c) / m, (j.upper - c) / m))
+        lower, upper = max(ref.lower, lo), min(ref.upper, hi)
+        if lower > upper:
+            raise RobotError(f"{what}: its limits leave '{ref.name}' (which it mimics) no position to take")
+        folded = replace(
+            ref,
+            lower=lower,
+            upper=upper,
+            damping=ref.damping + m * m * j.damping,
+            friction=ref.friction + abs(m) * j.friction,
+        )
+        if folded != ref:
+            _write_range_and_dynamics(elements[ref.name], folded)
+            notes.append(f"joint '{j.name}': mimics '{ref.name}'; its limits, damping and friction act on '{ref.name}'")
+        by_name[ref.name] = folded
+        by_name[j.name] = replace(j, lower=-math.inf, upper=math.inf, damping=0.0, friction=0.0)
+        _strip_mimic(elements[j.name])
+    return [by_name[j.name] for j in joints]
+
+
+def _write_range_and_dynamics(je: ET.Element, joint: UrdfJoint) -> None:
+    """Rewrite a joint element's limits and <dynamics> to ``joint``'s (both limits finite, or neither)."""
+    limit = je.find("limit")
+    if limit is None:
+        limit = ET.SubElement(je, "limit", effort="0", velocity="0")
+    if math.isfinite(joint.lower):
+        limit.set("lower", repr(joint.lower))
+        limit.set("upper", repr(joint.upper))
+    dyn = je.find("dynamics")
+    if dyn is None:
+        dyn = ET.SubElement(je, "dynamics")
+    dyn.set("damping", repr(joint.damping))
+    dyn.set("friction", repr(joint.friction))
+
+
+def _strip_mimic(je: ET.Element) -> None:
+    """A mimic joint's element without limits or <dynamics> (folded into the joint it follows). Its
+    <limit> element stays, without lower and upper: a revolute joint needs one (URDF), and PyBullet reads
+    a missing pair as lower 0 > upper -1, i.e. no limit; MuJoCo's and Pinocchio's are turned off in
+    ``mjcf.py`` and by Pinocchio's mimic joint itself."""
+    limit = je.find("limit")
+    if limit is None:
+        limit = ET.SubElement(je, "limit", effort="0", velocity="0")
+    limit.attrib.pop("lower", None)
+    limit.attrib.pop("upper", None)
+    for dyn in je.findall("dynamics"):
+        je.remove(dyn)
+
+
 def _find_root(link_names: list[str], joints: list[UrdfJoint], where: str) -> str:
     """The one link that is no joint's child: a fixed-base robot is a single tree."""
     children = {j.child for j in joints}
@@ -487,15 +739,18 @@ def _drop_engine_tags(root: ET.Element) -> None:
             root.remove(elem)
 
 
-def load_urdf(path: str | Path) -> UrdfModel:
+def load_urdf(path: str | Path, repair: bool = False) -> UrdfModel:
+    """The URDF file at ``path``, parsed (:func:`parse_urdf`); one RobotError line for anything wrong."""
     path = Path(path)
     try:
+        if path.stat().st_size > MAX_URDF_BYTES:
+            raise RobotError(f"{path}: {path.stat().st_size / 2**20:.0f} MiB is too large for a URDF")
         text = path.read_text()
     except FileNotFoundError:
         raise RobotError(f"{path}: no such URDF file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise RobotError(f"{path}: cannot read URDF ({exc})") from None
-    return parse_urdf(text, path.resolve())
+    return parse_urdf(text, path.resolve(), repair)
 
 
 def floating_at(model: UrdfModel, feet: tuple[str, ...]) -> UrdfModel:
@@ -546,3 +801,95 @@ def floating_at(model: UrdfModel, feet: tuple[str, ...]) -> UrdfModel:
         collision_spheres={k: v for k, v in model.collision_spheres.items() if k in feet},
         floating_root=True,
     )
+
+
+def lock_joints(model: UrdfModel, values: dict, where: str) -> UrdfModel:
+    """The physics description with the joints of ``values`` (name -> position, rad or m) frozen there.
+
+    Each becomes a fixed joint whose origin is its origin composed with its motion at that position
+    (a rotation about its axis, or a translation along it), so every backend loads the same single
+    transformation and the joint cannot move in any of them: locking is exact by construction. The
+    mimics of a locked joint are locked with it (at multiplier * value + offset); naming a mimic joint
+    itself is refused (lock the joint it follows). A position outside the joint's limits, an unknown
+    or fixed joint, or a value that is not a finite number is one RobotError line.
+    """
+    if not isinstance(values, dict):
+        raise RobotError(f"{where}: [locked_joints] must be a table of joint = position (rad or m)")
+    if not values:
+        return model
+    frozen = _locked_positions(model, values, where)
+    root = ET.fromstring(model.physics_urdf)
+    for je in root.findall("joint"):
+        if je.get("name") in frozen:
+            _freeze(je, frozen[je.get("name")])
+    parsed = parse_urdf(ET.tostring(root, encoding="unicode"), model.path)
+    notes = [f"joint '{n}': locked at {v:g} (a fixed joint, its position in the origin)" for n, v in frozen.items()]
+    return replace(
+        parsed,
+        name=model.name,
+        meshes=model.meshes,
+        notes=(*model.notes, *notes),
+        floating_root=model.floating_root,
+    )
+
+
+def _locked_positions(model: UrdfModel, values: dict, where: str) -> dict[str, float]:
+    """Joint name -> locked position, checked, the mimics of a locked joint included."""
+    joints = {j.name: j for j in model.joints}
+    frozen: dict[str, float] = {}
+    for name, value in values.items():
+        joint = joints.get(name)
+        if joint is None:
+            raise RobotError(f"{where}: locked_joints names unknown joint '{name}'")
+        if joint.type == "fixed":
+            raise RobotError(f"{where}: locked_joints.{name}: '{name}' is a fixed joint already")
+        if joint.mimic is not None:
+            raise RobotError(
+                f"{where}: locked_joints.{name}: '{name}' mimics '{joint.mimic.joint}'; lock '{joint.mimic.joint}' "
+                "(its mimics follow)"
+            )
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise RobotError(f"{where}: locked_joints.{name} must be a finite number (rad or m), got {value!r}")
+        if not joint.lower <= value <= joint.upper:
+            raise RobotError(
+                f"{where}: locked_joints.{name} = {value:g} is outside the joint limits [{joint.lower:g}, {joint.upper:g}]"
+            )
+        frozen[name] = float(value)
+        for follower in model.mimic_joints:
+            if follower.mimic.joint == name:
+                frozen[follower.name] = follower.mimic.multiplier * float(value) + follower.mimic.offset
+    return frozen
+
+
+def _freeze(je: ET.Element, position: float) -> None:
+    """Rewrite a movable joint element as a fixed joint at ``position`` (rad or m)."""
+    origin = je.find("origin")
+    xyz = np.array(_floats(origin.get("xyz") if origin is not None else None, 3, 0.0, "origin xyz"))
+    rpy = _floats(origin.get("rpy") if origin is not None else None, 3, 0.0, "origin rpy")
+    axis_elem = je.find("axis")
+    axis = np.array(_floats(axis_elem.get("xyz"), 3, 0.0, "axis") if axis_elem is not None else (1.0, 0.0, 0.0))
+    rotation = rpy_to_matrix(rpy)
+    if je.get("type") == "prismatic":
+        xyz = xyz + rotation @ (axis * position)
+    else:
+        rotation = rotation @ axis_angle_matrices(axis, np.array([position]))[0]
+    for elem in list(je):
+        if elem.tag not in ("parent", "child", "origin"):
+            je.remove(elem)
+    if origin is None:
+        origin = ET.SubElement(je, "origin")
+    origin.set("xyz", " ".join(repr(float(v)) for v in xyz))
+    origin.set("rpy", " ".join(repr(float(v)) for v in _matrix_to_rpy(rotation)))
+    je.set("type", "fixed")
+
+
+def _matrix_to_rpy(rotation: np.ndarray) -> tuple[float, float, float]:
+    """URDF roll-pitch-yaw of a rotation matrix (the inverse of ``rpy_to_matrix``; at pitch +-pi/2,
+    where roll and yaw share one axis, all of it is put in roll)."""
+    pitch = math.asin(max(-1.0, min(1.0, -float(rotation[2, 0]))))
+    if abs(rotation[2, 0]) < 1.0 - 1e-12:
+        roll = math.atan2(rotation[2, 1], rotation[2, 2])
+        yaw = math.atan2(rotation[1, 0], rotation[0, 0])
+    else:
+        roll, yaw = math.atan2(-rotation[1, 2], rotation[1, 1]), 0.0
+    return roll, pitch, yaw

@@ -74,3 +74,17 @@ def test_every_registered_robot_has_its_interface_check():
     commands = make("--no-print-directory", "-n", "-B", "conformance", "RUNS=/tmp/x").splitlines()
     for robot in LEGGED_ROBOTS:
         assert any(f"-m pipeline conformance --robot {robot}" in c for c in commands), robot
+
+
+def _view_command(*overrides: str) -> str:
+    commands = make("--no-print-directory", "-n", "view", "-o", "runs/cartpole/report/index.html", *overrides)
+    return next(c for c in commands.splitlines() if "bin/rerun" in c)
+
+
+def test_view_serves_on_localhost_unless_asked_otherwise():
+    """rerun's own default --bind is 0.0.0.0: its web viewer (9090) and gRPC (9876) on every interface."""
+    for display in ("DISPLAY=", "DISPLAY=:0"):  # the web viewer, and the native viewer's gRPC server
+        assert re.search(r"--bind 127\.0\.0\.1\b", _view_command(display))
+    assert re.search(r"--bind 0\.0\.0\.0\b", _view_command("DISPLAY=", "VIEW_ADDR=0.0.0.0"))
+    hint = make("--no-print-directory", "-n", "view", "-o", "runs/cartpole/report/index.html", "DISPLAY=")
+    assert "http://127.0.0.1:9090" in hint and "127.0.0.1 only" in hint

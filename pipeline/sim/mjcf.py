@@ -163,6 +163,10 @@ MAX_TILES = 4096
 """The most tiles a field may hold (a 64 x 64 grid): memory and compile time grow with the count."""
 FOOT_PRIORITY = 1
 """Geom priority of the foot spheres on tiles (tiles: 0): their contacts take the foot's friction."""
+MIMIC_IMPEDANCE = 0.9999
+"""solimp d of the mimic joints' equality constraints: mjMAXIMP, the stiffest MuJoCo allows."""
+MIMIC_TIMECONST_STEPS = 2
+"""solref time constant of the mimic equalities, in timesteps (refsafe's minimum)."""
 
 
 def build_spec(robot: Robot, tiles: TileField | None = None) -> mujoco.MjSpec:
@@ -195,6 +199,7 @@ def build_spec(robot: Robot, tiles: TileField | None = None) -> mujoco.MjSpec:
     spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
     spec.option.gravity = [0.0, 0.0, -9.81]
     _add_joints_and_sensors(spec, robot)
+    _stiffen_mimics(spec, robot)
     _add_actuators(spec, robot)
     _add_foot_sensors(spec, robot, tiles)
     return spec
@@ -226,6 +231,40 @@ def _add_joints_and_sensors(spec: mujoco.MjSpec, robot: Robot) -> None:
             objtype=mujoco.mjtObj.mjOBJ_JOINT,
             objname=name,
         )
+
+
+def _stiffen_mimics(spec: mujoco.MjSpec, robot: Robot) -> None:
+    """Each mimic joint (``Robot.mimic_joints``): the joint equality MuJoCo's URDF import makes of its
+    <mimic> (q = polycoef[0] + polycoef[1] q_ref), checked, made as stiff as MuJoCo allows, and the
+    mimic joint's own limit off (``robots.urdf`` folded it into the joint it follows, so the physics
+    URDF gives it none; said here too, so that no redundant limit row ever meets the coupling).
+
+    The equality is a soft constraint, MuJoCo's only kind: its impedance d leaves a fraction of about
+    1 - d of the coupling's acceleration unresisted. d = MIMIC_IMPEDANCE = 0.9999, mjMAXIMP (the default
+    0.9-0.95 leaves 5-10 %), and a time constant of MIMIC_TIMECONST_STEPS timesteps (the least that
+    refsafe keeps) pulls any drift back within a few steps; the parity table's mimic row measures what
+    remains (``parity.py``).
+    """
+    equalities = {e.name1: e for e in spec.equalities if e.type == mujoco.mjtEq.mjEQ_JOINT}
+    for joint in robot.mimic_joints:
+        eq, mimic = equalities.get(joint.name), joint.mimic
+        expected = [mimic.offset, mimic.multiplier, 0.0, 0.0, 0.0]
+        if eq is None or eq.name2 != mimic.joint or not np.allclose(eq.data[:5], expected, rtol=0.0, atol=1e-12):
+            raise RobotError(f"{robot.name}: MuJoCo did not import the <mimic> of joint '{joint.name}' as expected")
+        eq.solref = [MIMIC_TIMECONST_STEPS * robot.timestep_s, 1.0]
+        eq.solimp = [MIMIC_IMPEDANCE, MIMIC_IMPEDANCE, 0.001, 0.5, 2.0]
+        spec.joint(joint.name).limited = mujoco.mjtLimited.mjLIMITED_FALSE
+
+
+def mimic_addresses(model: mujoco.MjModel, robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    """(qpos addresses, dof addresses) of ``robot.mimic_joints``, in that order: a backend writes
+    them from ``robot.mimic_positions`` wherever it writes the canonical joints, so that a state never
+    starts off the coupling (the soft equality would pull it back, with forces no other engine has)."""
+    ids = [model.joint(j.name).id for j in robot.mimic_joints]
+    return (
+        np.array([model.jnt_qposadr[i] for i in ids], dtype=np.int64),
+        np.array([model.jnt_dofadr[i] for i in ids], dtype=np.int64),
+    )
 
 
 def _add_actuators(spec: mujoco.MjSpec, robot: Robot) -> None:

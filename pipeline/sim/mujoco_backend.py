@@ -43,6 +43,7 @@ from pipeline.sim.mjcf import (
     foot_geom,
     foot_pair,
     foot_sensor,
+    mimic_addresses,
     tile_geom,
 )
 from pipeline.sim.terrain import TileGround
@@ -69,6 +70,7 @@ class MujocoSimulator(Simulator):
         m = self.model
         self._qpos_adr = np.array([m.jnt_qposadr[m.joint(n).id] for n in robot.joint_names])
         self._dof_adr = np.array([m.jnt_dofadr[m.joint(n).id] for n in robot.joint_names])
+        self._mimic_qpos, self._mimic_dof = mimic_addresses(m, robot)
         self._body_ids = np.array([m.body(n).id for n in robot.link_names], dtype=np.int64)
         self._act_ids = np.array([m.actuator(n).id for n in robot.actuated], dtype=np.int64)
         self.batch = mujoco.batch.Batch(m, num_envs, nthread=nthread)
@@ -126,6 +128,9 @@ class MujocoSimulator(Simulator):
         self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         self._qpos[np.ix_(ids, self._qpos_adr)] = state.joint_pos
         self._qvel[np.ix_(ids, self._dof_adr)] = state.joint_vel
+        if self.robot.mimic_joints:  # derived coordinates, on their coupling (mjcf.mimic_addresses)
+            self._qpos[np.ix_(ids, self._mimic_qpos)] = self.robot.mimic_positions(state.joint_pos)
+            self._qvel[np.ix_(ids, self._mimic_dof)] = self.robot.mimic_velocities(state.joint_vel)
         if state.base is not None:
             a, v = self._base_qpos, self._base_dof
             self._qpos[ids, a : a + 3] = state.base.pos_w
@@ -159,6 +164,11 @@ class MujocoSimulator(Simulator):
                 self._qvel[:, v + 3 : v + 6].copy(),
             )
         return JointState(self._qpos[:, self._qpos_adr].copy(), self._qvel[:, self._dof_adr].copy(), base)
+
+    def mimic_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N, M) positions and velocities of ``robot.mimic_joints`` as MuJoCo has them (qpos, qvel of
+        their own joints, held to the coupling by soft equalities)."""
+        return self._qpos[:, self._mimic_qpos].copy(), self._qvel[:, self._mimic_dof].copy()
 
     def foot_contacts(self) -> FootContacts:
         """The feet's contact sensors at the last physics step. An environment reset since its last
@@ -258,6 +268,9 @@ class MujocoSimulator(Simulator):
             data = mujoco.MjData(model)
             data.qpos[self._qpos_adr] = state.joint_pos[i]
             data.qvel[self._dof_adr] = state.joint_vel[i]
+            if self.robot.mimic_joints:
+                data.qpos[self._mimic_qpos] = self.robot.mimic_positions(state.joint_pos[i : i + 1])[0]
+                data.qvel[self._mimic_dof] = self.robot.mimic_velocities(state.joint_vel[i : i + 1])[0]
             if base is not None:
                 a, v = self._base_qpos, self._base_dof
                 data.qpos[a : a + 7] = np.r_[base.pos_w[i], base.quat_wxyz[i]]

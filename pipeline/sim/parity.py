@@ -23,7 +23,8 @@ Tolerances (why these numbers; measured values are in the README):
   differs by its impedance where a joint sticks: 1e-4.
 - rollouts with PyBullet: PyBullet integrates damping explicitly, which differs from the implicit
   scheme by O(h D / M) per step: measured 3e-5 to 3e-4 rad over 1 s on the shipped robots, 1.5e-3
-  on a light third-party double pendulum (h D / M = 0.1): 1e-2. Interface bugs (joint order,
+  on a light third-party double pendulum (h D / M = 0.1): 1e-2. Where h D / M >= 1 PyBullet is
+  sub-stepped (``pybullet_backend.damping_substeps``): the xArm7 (28.6 on its wrist) in 30, 4e-4. Interface bugs (joint order,
   inertia import, default motors) show as 1e-1 to 1 rad.
 - limit rollouts: every engine enforces the limit, but not alike. MuJoCo's is a soft constraint
   (solref 0.02 s, see ``mjcf.py``) that yields on impact and under the press; PyBullet's is
@@ -35,6 +36,19 @@ Tolerances (why these numbers; measured values are in the README):
   Tolerances: 3e-2 with MuJoCo, 1e-2 otherwise (PyBullet yields up to 5e-3 under a saturated
   push). A backend without the limit shows as the joint's travel past it within 0.5 s: 0.13 rad
   on the Panda (its PD target is only 0.05 rad past), 0.31 m on the cart-pole.
+- robots with mimic joints (``Robot.mimic_joints``, derived coordinates outside the canonical state):
+  Pinocchio is exact (its own mimic joints: the reduced-coordinate model), MuJoCo's coupling is a soft
+  joint equality (impedance 0.9999 at most, ``mjcf._stiffen_mimics``), PyBullet's a gear constraint in
+  its iterative LCP. Pairs with MuJoCo: accelerations <= MIMIC_FD_TOLERANCE = 1e-3 (measured 1.6e-4 on
+  the Panda's fingers: the 1e-4 of the coupling's acceleration that the impedance leaves), rollouts
+  <= MIMIC_ROLLOUT_TOLERANCE = 1e-4 (measured 1.5e-6 on tests' mimic arm, 6e-8 on the Panda; MuJoCo's
+  implicit damping acts on the followed joint's dof alone and pulls the pair apart by h D / M per step,
+  which the equality then pulls back). A 'mimic' row per backend reports max |q_mimic - (m q_ref + c)|
+  over the rollout and the limit rollout, read from the engine's own mimic joint: MIMIC_TOLERANCE,
+  Pinocchio 1e-12 (0 by construction), MuJoCo 1e-5 (measured 3e-7 on the Panda, 1e-6 on the arm),
+  PyBullet 1e-5 (3e-6: the LCP's early stop where the followed joint's friction sticks). Under fast
+  passive motion (random 2 rad/s states falling for 0.4 s) MuJoCo lets the mimic lag up to 1.2e-4 m on the
+  Panda's damped fingers (7e-7 with their damping off), PyBullet 4e-6.
 """
 
 from __future__ import annotations
@@ -44,6 +58,7 @@ from itertools import combinations
 
 import numpy as np
 
+from pipeline.config import ConfigError
 from pipeline.sim import BACKENDS, JointState, make_simulator, simulator_class
 from pipeline.sim.reference import RigidBodyReference
 from randomization import PARAM_FIELDS, ParamBatch, PhysicsParams
@@ -60,6 +75,12 @@ ROLLOUT_TOLERANCE = {
     (False, "perturbed"): 1e-2,
 }
 """By ('is the exact pair', condition)."""
+MIMIC_FD_TOLERANCE = 1e-3
+"""Accelerations of pairs with MuJoCo on a robot with mimic joints (its coupling is soft; module docstring)."""
+MIMIC_ROLLOUT_TOLERANCE = 1e-4
+"""Rollouts of pairs with MuJoCo on a robot with mimic joints (its soft coupling lags; module docstring)."""
+MIMIC_TOLERANCE = {"pinocchio": 1e-12, "mujoco": 1e-5, "pybullet": 1e-5}
+"""'mimic' rows, by backend: max |q_mimic - (m q_ref + c)| over the rollouts, rad or m (module docstring)."""
 LIMIT_TOLERANCE = {True: 3e-2, False: 1e-2}
 """Limit rollouts, by 'MuJoCo is in the pair' (its soft limit yields; see the module docstring)."""
 LIMIT_DURATION_S = 0.5
@@ -260,7 +281,8 @@ class ParityRow:
     check: str
     """'accel' (forward dynamics, relative), 'rollout' (max |q| difference over 1 s) or 'limit'
     (the same, one joint pressed into its limit)."""
-    pair: tuple[str, str]
+    pair: tuple[str, ...]
+    """The two backends compared; one backend for a 'mimic' row."""
     error: float
     tolerance: float
     dropped: tuple[str, ...] = ()
@@ -277,7 +299,7 @@ def _accel_row(robot, condition, pair, params, dropped, state, torque) -> Parity
     samples = state.num_envs
     sliding = sliding_mask(robot, params, state, torque)
     note = ""
-    if sliding.sum() < samples // 4:
+    if sliding.sum() < max(1, samples // 4):  # none sliding: a few samples can all stick
         # Friction this strong sticks nearly everywhere: compare the rigid-body and damping
         # terms without it here (the rollouts still compare friction, sticking included).
         data = params.to_dict()
@@ -296,6 +318,8 @@ def _accel_row(robot, condition, pair, params, dropped, state, torque) -> Parity
     scale = np.maximum(np.abs(acc[b]).max(axis=1), 1.0)
     errors = np.abs(acc[a] - acc[b]).max(axis=1) / scale
     tol = FD_TOLERANCE[frozenset(pair) == EXACT_PAIR]
+    if robot.mimic_joints and "mujoco" in pair:
+        tol = max(tol, MIMIC_FD_TOLERANCE)
     return ParityRow(condition, "accel", pair, float(np.max(errors[sliding])), tol, dropped, note)
 
 
@@ -325,6 +349,8 @@ def _rollout_row(robot, condition, pair, params, dropped, rollout: Rollout) -> P
         notes += explicit_damping_warnings(robot, params)
     note = "; ".join(notes)
     tol = ROLLOUT_TOLERANCE[(frozenset(pair) == EXACT_PAIR, condition)]
+    if robot.mimic_joints and "mujoco" in pair:
+        tol = max(tol, MIMIC_ROLLOUT_TOLERANCE)
     return ParityRow(condition, "rollout", pair, error, tol, dropped, note)
 
 
@@ -362,6 +388,8 @@ def run_parity(
             f"robot '{robot.name}' has a floating base: its interface check is "
             f"`python -m pipeline conformance --robot {robot.name}` (free fall, contacts, limits)"
         )
+    if samples < 1:
+        raise ConfigError(f"parity needs at least 1 sample (--samples), got {samples}")
     rows: list[ParityRow] = []
     conditions = {"nominal": PhysicsParams(), "perturbed": perturbed_params(robot)}
     for c, (condition, params) in enumerate(conditions.items()):
@@ -377,7 +405,31 @@ def run_parity(
             press = make_limit_rollout(robot, pair_params)
             if press is not None:
                 rows.append(_limit_row(robot, condition, pair, pair_params, dropped, press))
+        for name in backends if robot.mimic_joints else ():
+            own, dropped = restrict(params, simulator_class(name).supported_params)
+            rollout = make_rollout(robot, own, duration_s, np.random.default_rng([seed, c, 2]))
+            rows.append(_mimic_row(robot, condition, name, own, dropped, rollout, make_limit_rollout(robot, own)))
     return rows
+
+
+def _mimic_row(robot, condition, name, params, dropped, rollout: Rollout, press: LimitRollout | None) -> ParityRow:
+    """How well one backend holds the mimic relations: max |q_mimic - (m q_ref + c)| (rad or m) over the
+    rollout and the limit rollout, read from the engine's own mimic joints (``mimic_state``)."""
+    errors = np.zeros(len(robot.mimic_joints))
+    for experiment in (rollout, None if press is None else press.rollout):
+        if experiment is None:
+            continue
+        sim = make_simulator(name, robot, 1)
+        sim.set_params(ParamBatch.from_params(robot, params, 1))
+        sim.reset(experiment.start)
+        for command in experiment.commands:
+            sim.step(command[None], experiment.substeps)
+            held = np.abs(sim.mimic_state()[0] - robot.mimic_positions(sim.state().joint_pos))[0]
+            errors = np.maximum(errors, held)
+        sim.close()
+    worst = robot.mimic_joints[int(np.argmax(errors))]
+    note = f"worst: {worst.name} = {worst.mimic.multiplier:g} {worst.mimic.joint} + {worst.mimic.offset:g}"
+    return ParityRow(condition, "mimic", (name,), float(errors.max()), MIMIC_TOLERANCE.get(name, 0.0), dropped, note)
 
 
 def parity_json(robot: Robot, rows: list[ParityRow]) -> dict:
@@ -402,14 +454,20 @@ def parity_json(robot: Robot, rows: list[ParityRow]) -> dict:
 
 
 def explicit_damping_warnings(robot: Robot, params: PhysicsParams) -> list[str]:
-    """Joints whose damping PyBullet's explicit integration cannot take at this timestep.
+    """How PyBullet sub-steps the robot (``pybullet_backend.damping_substeps``), and the joints whose
+    damping its explicit integration still cannot take at that step h / k.
 
-    Explicit damping is stable while h D / M_jj < 2 (M_jj the joint's inertia at the default pose)."""
+    Explicit damping is stable while (h / k) D / M_jj < 2 (M_jj the joint's inertia at the default
+    pose, at these parameters); the sub-steps are chosen for < 1 at nominal."""
+    from pipeline.sim.pybullet_backend import damping_substeps, substep_note
+
+    k = damping_substeps(robot)[0]
     ref = RigidBodyReference(robot, params)
     inertia = np.diag(ref.joint_inertia(np.array(robot.default_pose)))
-    ratio = robot.timestep_s * ref.joint_damping / inertia
-    return [
-        f"PyBullet's explicit damping is unstable on {name} (h D / M = {r:.3g}, needs < 2)"
+    ratio = robot.timestep_s / k * ref.joint_damping / inertia
+    note = substep_note(robot)
+    return ([note] if note else []) + [
+        f"PyBullet's explicit damping is unstable on {name} (h D / M = {r:.3g} at its step, needs < 2)"
         for name, r in zip(robot.joint_names, ratio, strict=True)
         if r >= 2.0
     ]

@@ -382,7 +382,7 @@ class PinocchioSimulator(Simulator):
         """Coulomb friction torque (v-order) of env i resolved on the next step's velocity
         (``coulomb_friction_torque``), and M^-1. One environment: ``forward_dynamics``; the step
         solves every environment's friction in one batch."""
-        minv = pin.computeMinverse(self._models[i], self._datas[i], q)
+        minv = self._layout.minverse(self._models[i], self._datas[i], q)
         minv[self._lower] = minv.T[self._lower]  # Pinocchio fills the upper triangle only
         v_free = v + dt * a_free
         tau = coulomb_friction_torque(minv[None], v_free[None], self._friction_bound(i, v)[None], dt)
@@ -411,13 +411,13 @@ class PinocchioSimulator(Simulator):
         use_implicit = implicit and self._has_damping[i]
         extra = () if fext is None else (fext,)
         if self._has_friction[i]:
-            a_free = pin.aba(self._models[i], self._datas[i], q, v, total, *extra).copy()
+            a_free = self._layout.aba(self._models[i], self._datas[i], q, v, total, *extra).copy()
             tau_f, minv = self._coulomb_friction(i, q, v, a_free, dt)
             if not use_implicit:
                 return a_free + minv @ tau_f
             total = total + tau_f
         model = self._implicit[i] if use_implicit else self._models[i]
-        return pin.aba(model, self._datas[i], q, v, total, *extra).copy()
+        return self._layout.aba(model, self._datas[i], q, v, total, *extra).copy()
 
     def _external_forces(self, i: int, data: pin.Data) -> pin.StdVec_Force:
         """Env i's held link forces as Pinocchio external forces, one per joint in its own frame
@@ -517,7 +517,7 @@ class PinocchioSimulator(Simulator):
         returns the next ones (new arrays). ``pushed``: the envs with held link forces."""
         h, ids, id_list = self.dt, plan["ids"], plan["id_list"]
         total = self._actuator(rows, command_v, pos_v, v, h) - self._damping_v[rows] * v
-        aba = pin.aba
+        aba = self._layout.aba  # pin.aba, or reference.mimic_aba on a robot with mimic joints
         extra = {}
         """Per position in ``ids`` of a pushed env: its external forces (aba's trailing argument)."""
         if pushed:
@@ -528,7 +528,7 @@ class PinocchioSimulator(Simulator):
                     extra[k] = (self._external_forces(i, datas[i]),)
         fk, fk_list = plan["friction"], plan["friction_list"]
         if fk_list:
-            minverse = pin.computeMinverse
+            minverse = self._layout.minverse
             a_free, minv = [], []
             if extra:
                 for k, (model, data) in zip(fk_list, plan["first"], strict=True):
@@ -733,7 +733,7 @@ class PinocchioSimulator(Simulator):
         """(M + armature + h D)^-1 at q, full (v-order): the step's inverse inertia, which maps a
         joint impulse to the velocity change it makes under implicit damping."""
         model = self._implicit[i] if self._has_damping[i] else self._models[i]
-        minv = pin.computeMinverse(model, self._datas[i], q)
+        minv = self._layout.minverse(model, self._datas[i], q)
         minv[self._lower] = minv.T[self._lower]  # Pinocchio fills the upper triangle only
         return minv
 
@@ -772,6 +772,11 @@ class PinocchioSimulator(Simulator):
     def state(self) -> JointState:
         base = self._layout.base_from_pin(self._q, self._v) if self.robot.floating_base else None
         return JointState(self._angle.copy(), self._v[:, self._v_idx].copy(), base)
+
+    def mimic_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N, M) positions and velocities of ``robot.mimic_joints``: Pinocchio's mimic joints have no
+        coordinates of their own (``reference.py``), so these are the relation itself, exact."""
+        return self.robot.mimic_positions(self._angle), self.robot.mimic_velocities(self._v[:, self._v_idx])
 
     def forward_dynamics(self, state: JointState, joint_torque: np.ndarray) -> np.ndarray:
         """Accelerations at ``state`` (contacts bypassed; held link forces too). A floating base's

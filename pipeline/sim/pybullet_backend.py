@@ -11,6 +11,17 @@ each is undone here and tested:
   applied by us, explicitly;
 - torque control does not clamp to the URDF effort: the command is clamped like everywhere else;
 - joint speeds are clamped to 100 rad/s (maxJointVelocity): lifted.
+Joint damping is an explicit torque -D v, and explicit damping is unstable once h D / M >= 2 (the
+xArm7's wrist: D 2 N·m·s/rad on 0.14 g·m², 28.6 at 2 ms; its rollouts reached 1.7e5 rad). So a robot
+whose damping is stiff for its step h is sub-stepped: ``damping_substeps`` picks the least k with
+(h / k) lambda_max(M^-1 D) < 1 at the default pose (>= every (h / k) D_jj / M_jj; on the xArm7 rho
+varies by 1.7 % over the joint range, the margin to 2 covers that and randomised parameters); each
+physics step is then k PyBullet steps of h / k under the same held actuator torque (MuJoCo and
+Pinocchio hold it over h too), the damping re-read at each; a note says so on stderr. The xArm7 takes
+30 and its parity rollouts agree with the others' to 4e-4 rad (8e-4 perturbed); k is 1 on every
+shipped robot (Go1 h rho = 0.01), whose steps are bit for bit what they were. Treating the damping
+implicitly instead would need M(q) and the bias forces from PyBullet at every step and environment,
+and would still be explicit against the friction motor and limit rows that the LCP adds after it.
 Coulomb friction is PyBullet's joint friction idiom: a velocity motor with target 0 whose force
 is capped at the friction level.
 Joint position limits need nothing here: loadURDF gives every revolute and prismatic joint with
@@ -72,6 +83,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import tempfile
 import xml.etree.ElementTree as ET
 
@@ -92,6 +104,7 @@ from pipeline.sim.base import (
     actuator_torque,
     gravity_in_plane,
 )
+from pipeline.sim.reference import RigidBodyReference
 from randomization import ParamBatch
 from robots import Robot, RobotError
 
@@ -105,6 +118,12 @@ ENV_SPACING_M = 2.0
 point, which the canonical state never shows). They could share one spot -- collision filtering keeps
 them from touching -- but Bullet's broadphase would still pair every copy's link AABBs with every
 other's before the filter: measured 250 us per environment and physics step at 100 Go1 copies."""
+MIMIC_ERP = 1.0
+"""Position feedback of the mimic gear constraints: the whole error corrected in one step. Measured on
+the Panda's fingers (perturbed parity rollout): max |q_mimic - q_ref| 2.3e-5 m with 0 (velocity only),
+1.1e-5 with Bullet's 0.2, 3.0e-6 with 1.0, stable also under fast passive motion."""
+MIMIC_MAX_FORCE = 1e9
+"""N or N·m: the gear constraints' force bound, far above any coupling force (effectively unbounded)."""
 LIFT_M = 100.0
 """How far ``forward_dynamics`` lifts floating bases for its step: clear of the ground (contacts
 bypassed); the dynamics of a free base do not depend on where it is."""
@@ -170,6 +189,51 @@ def _grid_offsets(n: int) -> np.ndarray:
     return np.column_stack([(k % side) * ENV_SPACING_M, (k // side) * ENV_SPACING_M, np.zeros(n)])
 
 
+DAMPING_RULE = 1.0
+"""PyBullet steps a robot's physics step h in k sub-steps, k the least with (h / k) rho < DAMPING_RULE,
+rho = lambda_max(M^-1 D) (``damping_substeps``). Explicit damping is stable below 2: the rest is margin
+for poses and parameters other than nominal (on the xArm7, rho varies by 1.7 % over its joint range)."""
+MAX_DAMPING_SUBSTEPS = 100
+"""No more sub-steps than this: a joint that needs more (damping on a near-massless link) stays
+unstable, and parity says so (``parity.explicit_damping_warnings``)."""
+_NOTED: set[tuple[str, int]] = set()
+"""(robot, sub-steps) already noted on stderr in this process: one note, not one per simulator."""
+
+
+def damping_substeps(robot: Robot) -> tuple[int, float, str]:
+    """(k, h D_jj / M_jj, joint): PyBullet sub-steps per physics step, and the worst joint's ratio at h.
+
+    M is the joint-space inertia at the default pose (the URDF's, nominal parameters) and D the URDF
+    damping. k is chosen on rho = lambda_max(M^-1 D), the stability bound of explicit damping on the
+    coupled joints, which is at least every D_jj / M_jj: (h / k) D_jj / M_jj < DAMPING_RULE on every
+    joint. 1 wherever h rho < 1, which is every shipped robot (the largest: Go1 0.01)."""
+    ref = RigidBodyReference(robot)
+    inertia = ref.joint_inertia(np.array(robot.default_pose))
+    root = np.sqrt(ref.joint_damping)
+    # lambda_max(M^-1 D) = lambda_max(D^1/2 M^-1 D^1/2), a symmetric matrix (pinv: a joint moving
+    # only massless links has no inertia at all, and no damping step to be unstable).
+    rho = float(np.linalg.eigvalsh(root[:, None] * np.linalg.pinv(inertia) * root[None, :]).max())
+    diag = np.diag(inertia)
+    ratio = np.divide(robot.timestep_s * ref.joint_damping, diag, out=np.zeros_like(diag), where=diag > 0)
+    worst = int(np.argmax(ratio))
+    k = math.floor(robot.timestep_s * rho / DAMPING_RULE) + 1
+    return min(k, MAX_DAMPING_SUBSTEPS), float(ratio[worst]), robot.joint_names[worst]
+
+
+def substep_note(robot: Robot, chosen: tuple[int, float, str] | None = None) -> str | None:
+    """One line saying how PyBullet sub-steps this robot (``chosen``: its ``damping_substeps``, when
+    already computed), or None when it takes single steps."""
+    k, ratio, joint = chosen or damping_substeps(robot)
+    if k == 1:
+        return None
+    h_ms = 1e3 * robot.timestep_s
+    return (
+        f"PyBullet takes {k} sub-steps of {h_ms / k:.3g} ms per {h_ms:g} ms physics step: its "
+        f"explicit joint damping needs h D / M < {DAMPING_RULE:g} ({joint}: {ratio:.3g} at {h_ms:g} ms, "
+        f"{ratio / k:.3g} at {h_ms / k:.3g} ms)"
+    )
+
+
 class PybulletSimulator(Simulator):
     name = "pybullet"
     # PyBullet cannot move a loaded link's inertial frame, and has no rotor inertia.
@@ -191,7 +255,7 @@ class PybulletSimulator(Simulator):
             self.client = BulletClient(connection_mode=pb.DIRECT)
         c = self.client
         c.setGravity(0, 0, -9.81)
-        c.setTimeStep(robot.timestep_s)
+        self._use_damping_substeps()  # sets the PyBullet time step
         fd, path = tempfile.mkstemp(suffix=".urdf")
         try:
             with os.fdopen(fd, "w") as fh:
@@ -212,6 +276,8 @@ class PybulletSimulator(Simulator):
         link_index[c.getBodyInfo(body)[0].decode()] = -1
         self._joints = [index[n] for n in robot.joint_names]
         self._act_joints = [self._joints[k] for k in robot.actuated_index]
+        self._mimic_joints = [index[j.name] for j in robot.mimic_joints]
+        """PyBullet joint indices of ``robot.mimic_joints`` (``_couple_mimics``)."""
         self._links = [link_index[n] for n in robot.link_names]
         massive = {li.name for li in robot.urdf.inertials}
         self._nominal_inertia_diag = {}
@@ -228,6 +294,8 @@ class PybulletSimulator(Simulator):
                 # of a floating robot are let back in against the ground below).
                 c.setCollisionFilterGroupMask(b, li, 0, 0)
             c.setJointMotorControlArray(b, self._joints, pb.VELOCITY_CONTROL, forces=[0.0] * len(self._joints))
+            if self._mimic_joints:
+                self._couple_mimics(b)
         for name, li in zip(robot.link_names, self._links, strict=True):
             self._nominal_inertia_diag[name] = np.array(c.getDynamicsInfo(body, li)[2])
         self._friction = np.zeros((num_envs, robot.n_joints))
@@ -237,6 +305,57 @@ class PybulletSimulator(Simulator):
         if robot.floating_base:
             self._setup_floating_base(link_index)
         self._apply_params(self.params, np.arange(num_envs))
+
+    def _couple_mimics(self, body: int) -> None:
+        """One gear constraint per mimic joint of ``body``: q_mimic = m q_ref + c (``robot.mimic_joints``).
+
+        Bullet's btMultiBodyGearConstraint is the velocity row v_A + r v_B = 0 with, given an erp, the
+        position error (q_A + r q_B) - relativePositionTarget fed back like a joint limit's. With A the
+        mimic, B the joint it follows, r = -m and target c it is the mimic relation. It is solved with
+        the other constraint rows (limits, friction motors) by the same iterative LCP, so it holds to
+        that solve's tolerance (the parity table's mimic row measures it). The mimic's own velocity motor
+        is off (no hold) and it has no damping (``robots.urdf`` folded its damping and friction into the
+        joint it follows); maxForce MIMIC_MAX_FORCE N or N·m: never the bound of the coupling."""
+        c = self.client
+        c.setJointMotorControlArray(
+            body, self._mimic_joints, pb.VELOCITY_CONTROL, forces=[0.0] * len(self._mimic_joints)
+        )
+        index = dict(zip(self.robot.joint_names, self._joints, strict=True))
+        for joint, link in zip(self.robot.mimic_joints, self._mimic_joints, strict=True):
+            mimic = joint.mimic
+            cid = c.createConstraint(
+                body, link, body, index[mimic.joint], pb.JOINT_GEAR, [0, 0, 1], [0, 0, 0], [0, 0, 0]
+            )
+            c.changeConstraint(
+                cid,
+                gearRatio=-mimic.multiplier,
+                relativePositionTarget=mimic.offset,
+                erp=MIMIC_ERP,
+                maxForce=MIMIC_MAX_FORCE,
+            )
+
+    def mimic_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N, M) positions and velocities of ``robot.mimic_joints`` as PyBullet has them (their own
+        joints, held to the relation by gear constraints)."""
+        pos = np.empty((self.num_envs, len(self._mimic_joints)))
+        vel = np.empty_like(pos)
+        for i, b in enumerate(self.bodies):
+            states = self.client.getJointStates(b, self._mimic_joints) if self._mimic_joints else []
+            pos[i] = [s[0] for s in states]
+            vel[i] = [s[1] for s in states]
+        return pos, vel
+
+    def _use_damping_substeps(self) -> None:
+        """Set the PyBullet time step h / k (``damping_substeps``), noting k > 1 once on stderr."""
+        chosen = damping_substeps(self.robot)
+        self.damping_substeps = chosen[0]
+        """PyBullet steps per physics step of the robot: 1 unless its damping is stiff for h."""
+        self.bullet_dt_s = self.robot.timestep_s / self.damping_substeps
+        self.client.setTimeStep(self.bullet_dt_s)
+        note = substep_note(self.robot, chosen)
+        if note is not None and (self.robot.name, self.damping_substeps) not in _NOTED:
+            _NOTED.add((self.robot.name, self.damping_substeps))
+            print(f"note: {self.robot.name}: {note}", file=sys.stderr)
 
     def _setup_floating_base(self, link_index: dict[str, int]) -> None:
         """The ground plane, the feet's contact properties, and the base's inertial frames."""
@@ -288,6 +407,12 @@ class PybulletSimulator(Simulator):
         for k, i in enumerate(ids):
             for j, q, v in zip(self._joints, state.joint_pos[k], state.joint_vel[k], strict=True):
                 self.client.resetJointState(self.bodies[i], j, q, v)
+        if self._mimic_joints:  # derived coordinates, started on their coupling
+            mimic_pos = self.robot.mimic_positions(state.joint_pos)
+            mimic_vel = self.robot.mimic_velocities(state.joint_vel)
+            for k, i in enumerate(ids):
+                for j, q, v in zip(self._mimic_joints, mimic_pos[k], mimic_vel[k], strict=True):
+                    self.client.resetJointState(self.bodies[i], j, q, v)
         if state.base is not None:
             self._write_com(ids, *self._to_com(state.base, ids))
 
@@ -383,14 +508,23 @@ class PybulletSimulator(Simulator):
             pos, vel = self._joint_state()
             torque = np.zeros_like(pos)
             torque[:, idx] = actuator_torque(self.robot, self.params, command, pos, vel)
+            self._physics_step(torque, vel)
+        if self.robot.floating_base:
+            self._contacts_read = False
+
+    def _physics_step(self, torque: np.ndarray, vel: np.ndarray) -> None:
+        """One physics step h of the robot: ``damping_substeps`` PyBullet steps, the actuator torque
+        held over all of them (as MuJoCo and Pinocchio hold it over h), the explicit damping taken at
+        each one's own velocity. With 1, exactly the one step that the shipped robots always took."""
+        for k in range(self.damping_substeps):
+            if k:
+                _, vel = self._joint_state()
             self._apply_joint_torque(torque, vel)
             if self._link_forces is not None:
                 self._apply_held_forces()
             self.client.stepSimulation()
             if self.robot.floating_base:
                 self._track_orientation()
-        if self.robot.floating_base:
-            self._contacts_read = False
 
     def apply_link_forces(self, forces_n: np.ndarray) -> None:
         forces = np.asarray(forces_n, dtype=np.float64)
@@ -445,7 +579,7 @@ class PybulletSimulator(Simulator):
         self.client.stepSimulation()
         after = self.state()
         self.reset(saved)
-        return (after.joint_vel - state.joint_vel) / self.robot.timestep_s
+        return (after.joint_vel - state.joint_vel) / self.bullet_dt_s  # one PyBullet step
 
     def _floating_dynamics(self, state: JointState, joint_torque: np.ndarray) -> np.ndarray:
         """(N, 6 + J): one step as above, taken with the bases lifted LIFT_M clear of the ground (no
@@ -454,7 +588,7 @@ class PybulletSimulator(Simulator):
         d/dt lin_vel_w = a_com - dw/dt x r - w x (w x r), d/dt ang_vel_b = R^T dw/dt.
         The world is restored from a saveState snapshot: positions, velocities and contact points bit
         for bit, so the next step is the one it would have been (3 ms a Go1 to save)."""
-        h, ids = self.robot.timestep_s, np.arange(self.num_envs)
+        h, ids = self.bullet_dt_s, np.arange(self.num_envs)
         saved = self.client.saveState()  # the whole world, contact points (warm start) included
         b = state.base
         lifted = BaseState(b.pos_w + np.array([0.0, 0.0, LIFT_M]), b.quat_wxyz, b.lin_vel_w, b.ang_vel_b)

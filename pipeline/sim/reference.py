@@ -15,6 +15,11 @@ simulator builds its per-environment models with it too. Traps handled here:
 - ``aba`` uses ``model.armature`` but not ``model.damping`` or ``model.friction``: viscous damping
   and Coulomb friction are joint torques added by the caller;
 - ``crba`` and ``computeMinverse`` fill the upper triangle only;
+- URDF mimic joints (``Robot.mimic_joints``) are read as Pinocchio mimic joints (``mimic=True``): no q or
+  v entries of their own, so nq and nv count the canonical joints only and the model is the exact
+  reduced-coordinate one. Pinocchio 4.1's ``crba`` and ``rnea`` take them, ``aba`` and
+  ``computeMinverse`` raise ("does not support Joint Mimic"): ``PinocchioModel.aba`` / ``.minverse``
+  are those two, or ``mimic_aba`` / ``mimic_minverse`` built from crba and rnea on such a robot;
 - a floating-base robot (``robot.floating_base``) is built with ``pin.JointModelFreeFlyer()`` at its
   root (the physics URDF is rooted at the base link, the Go1's trunk, which becomes the root joint's
   body). Its q starts with [x y z qx qy qz qw] (the quaternion xyzw, scalar last) and its v with
@@ -37,13 +42,46 @@ FOOT_FRAME_SUFFIX = "__foot_sphere"
 
 
 def build_pinocchio_model(robot: Robot) -> pin.Model:
-    """The robot's Pinocchio model from its physics URDF; a free-flyer root for a floating base."""
+    """The robot's Pinocchio model from its physics URDF; a free-flyer root for a floating base; URDF
+    mimic joints as Pinocchio mimic joints (no configuration of their own) when the robot has any."""
     try:
+        mimic = {"mimic": True} if robot.mimic_joints else {}
         if robot.floating_base:
-            return pin.buildModelFromXML(robot.urdf.physics_urdf, pin.JointModelFreeFlyer())
-        return pin.buildModelFromXML(robot.urdf.physics_urdf)
+            return pin.buildModelFromXML(robot.urdf.physics_urdf, pin.JointModelFreeFlyer(), **mimic)
+        return pin.buildModelFromXML(robot.urdf.physics_urdf, **mimic)
     except (RuntimeError, ValueError) as exc:
         raise RobotError(f"{robot.name}: Pinocchio cannot load the URDF ({str(exc).splitlines()[0]})") from None
+
+
+def mimic_aba(model: pin.Model, data: pin.Data, q: np.ndarray, v: np.ndarray, tau: np.ndarray, fext=None):
+    """``pin.aba`` for a model with mimic joints, which Pinocchio 4.1's aba refuses: a = M^-1 (tau - b)
+    with M from ``crba`` (armature included) and b from ``rnea`` at zero acceleration, both of which
+    take mimic joints. That is the reduced-coordinate dynamics G^T M_full G a = G^T (tau - b_full) of
+    q_full = G q + c, exact (measured against the projection on the Panda: M to 0, b to 1e-14)."""
+    mass = _mimic_crba(model, data, q)
+    zero = np.zeros(model.nv)
+    bias = pin.rnea(model, data, q, v, zero) if fext is None else pin.rnea(model, data, q, v, zero, fext)
+    return np.linalg.solve(mass, tau - bias)
+
+
+def mimic_minverse(model: pin.Model, data: pin.Data, q: np.ndarray) -> np.ndarray:
+    """``pin.computeMinverse`` for a model with mimic joints (which it refuses): the full inverse of
+    crba's M (armature included), symmetric."""
+    return np.linalg.inv(_mimic_crba(model, data, q))
+
+
+def _mimic_crba(model: pin.Model, data: pin.Data, q: np.ndarray) -> np.ndarray:
+    """M(q) (full, symmetric, armature included) of a model with mimic joints, from ``crba``.
+
+    Trap, measured on Pinocchio 4.1: with a mimic joint, crba does not clear ``data.Fcrb`` before it
+    accumulates into it, so on a Data it has used before, the entries coupling a joint *below* the mimic
+    to the joints above it carry the previous call's values (6e-5 to 1e-2 off on the test arm; exact on a
+    fresh Data, and on the Panda, whose mimic finger carries no joint). Zeroing Fcrb first makes every
+    call equal to a fresh Data's, bit for bit (checked against the G^T M G projection)."""
+    for block in data.Fcrb:
+        block[:, :] = 0.0
+    mass = pin.crba(model, data, q)
+    return np.triu(mass) + np.triu(mass, 1).T  # crba fills the upper triangle only
 
 
 class PinocchioModel:
@@ -64,6 +102,11 @@ class PinocchioModel:
         """Per canonical joint: its index in v ("v-order")."""
         self.continuous = np.array([m.nqs[i] == 2 for i in self.joint_ids])
         """Per canonical joint: a continuous joint, (cos, sin) in q."""
+        mimic = bool(robot.mimic_joints)
+        self.aba = mimic_aba if mimic else pin.aba
+        """Forward dynamics on this robot's models: ``pin.aba``, or ``mimic_aba`` with mimic joints."""
+        self.minverse = mimic_minverse if mimic else pin.computeMinverse
+        """M^-1 (upper triangle at least): ``pin.computeMinverse``, or ``mimic_minverse`` with mimic joints."""
         self.floating = robot.floating_base
         self.foot_frames: list[int] = []
         """Per foot (``robot.feet`` order): the id of a frame at its sphere's centre (floating robots)."""
@@ -172,6 +215,8 @@ class PinocchioModel:
 
     def joint_inertia(self, model: pin.Model, data: pin.Data, joint_pos: np.ndarray) -> np.ndarray:
         """Joint-space inertia matrix (J, J) at canonical positions, armature included."""
+        if self.robot.mimic_joints:
+            return _mimic_crba(model, data, self.to_pin_q(joint_pos))[np.ix_(self.v_idx, self.v_idx)]
         mass = pin.crba(model, data, self.to_pin_q(joint_pos))
         mass = np.triu(mass) + np.triu(mass, 1).T  # Pinocchio fills the upper triangle only
         return mass[np.ix_(self.v_idx, self.v_idx)]
@@ -239,4 +284,4 @@ class RigidBodyReference:
         total = lay.to_pin_v(joint_torque) - lay.to_pin_v(self.joint_damping) * v
         if self.joint_friction.any():  # frictionless: not even a -0.0 term, the simulator's own sum
             total = total - lay.to_pin_v(self.joint_friction) * np.sign(v)
-        return pin.aba(self.model, self.data, lay.to_pin_q(joint_pos), v, total)[lay.v_idx]
+        return lay.aba(self.model, self.data, lay.to_pin_q(joint_pos), v, total)[lay.v_idx]

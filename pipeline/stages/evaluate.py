@@ -46,7 +46,9 @@ from pipeline.artifacts import (
     write_manifest,
 )
 from pipeline.config import resolve_randomization
+from pipeline.contract_check import mismatches
 from pipeline.env import NO_LOOP_TERMS
+from pipeline.external_policy import is_external, load_external
 from pipeline.parallel import run_jobs
 from pipeline.policy_io import ContractError, Policy, PolicyContract, load_torchscript
 from pipeline.rollout import run_episodes, zero_action_policy
@@ -56,6 +58,7 @@ from pipeline.tasks import Task, make_task
 from randomization import ParamError
 from randomization.distributions import DomainRandomization, resolve
 from randomization.profiles import PROFILES, ROBUSTNESS_GRID, LoopTerms, RealityProfile
+from robots.registry import load_policy_robot
 from robots.tomlfile import read_toml
 
 TRAJECTORY_EPISODES = 3
@@ -127,16 +130,22 @@ class Results:
 def load_policy(policy_dir: Path) -> tuple[Policy, PolicyContract]:
     """The TorchScript policy (its memory driven as its contract says) and its contract, or a
     ContractError naming what is wrong: a network whose inputs, widths or recurrent state do not
-    match the contract's memory is refused before any episode."""
+    match the contract's memory is refused before any episode. A user's folder (policy.onnx or
+    policy.pt + contract.toml, ``pipeline.external_policy``) gives its network driven through its
+    contract, speaking the task's contract, which is returned: the evaluation runs in task units."""
     policy_dir = Path(policy_dir)
+    if is_external(policy_dir):
+        policy, task_contract, _ = load_external(policy_dir)
+        return policy, task_contract
     contract = PolicyContract.load(policy_dir / "policy.json")
     return load_torchscript(policy_dir / "policy.pt", contract), contract
 
 
-def check_contract(contract: PolicyContract) -> tuple[robots.Robot, Task]:
-    """The robot and task the contract names, refusing any mismatch by name."""
+def check_contract(contract: PolicyContract, policy_dir: Path | None = None) -> tuple[robots.Robot, Task]:
+    """The robot and task the contract names, refusing any mismatch by name. The robot is the policy
+    folder's own copy (``robot/``, a robot outside robots/) when it has one, else the registered one."""
     try:
-        robot = robots.load(contract.robot)
+        robot = robots.load(contract.robot) if policy_dir is None else load_policy_robot(contract.robot, policy_dir)
     except robots.RobotError as exc:
         raise ContractError(f"policy.json: {exc}") from None
     contract.check_robot(robot)
@@ -154,6 +163,18 @@ def check_contract(contract: PolicyContract) -> tuple[robots.Robot, Task]:
                 f"(policy: {getattr(contract, field.name)!r}, task: {getattr(expected, field.name)!r})"
             )
     return robot, task
+
+
+def refuse_contract_mismatch(policy_dir: Path) -> None:
+    """contract-check first: a contract that disagrees with the robot as any engine loads it is refused
+    in one line naming the mismatches (the table: ``python -m pipeline contract-check``)."""
+    found = mismatches(policy_dir)
+    if found:
+        more = f" (and {len(found) - 3} more)" if len(found) > 3 else ""
+        raise ContractError(
+            f"{policy_dir}: contract-check fails: {'; '.join(found[:3])}{more}; "
+            f"see `python -m pipeline contract-check --policy {policy_dir}`"
+        )
 
 
 def training_randomization(policy_dir: Path) -> DomainRandomization:
@@ -221,6 +242,30 @@ def sweep_domains(omitted: dict[str, str] | None = None) -> list[Domain]:
     return out
 
 
+def interface_check(robot: robots.Robot) -> dict:
+    """parity.json: the backend parity table of a fixed-base robot, or for a legged one the contact
+    conformance suite (``pipeline.sim.conformance``) in parity's row form, where a disagreement with
+    a known physical cause (the engines' contact models) passes and an unexplained one fails."""
+    if not robot.floating_base:
+        return parity_json(robot, run_parity(robot))
+    from pipeline.sim.conformance import run_conformance
+
+    rows = [
+        {
+            "condition": "contact",
+            "check": r.check,
+            "pair": r.engine.split(" vs "),
+            "error": float(r.measured),
+            "tolerance": float(r.tolerance),
+            "passed": r.status != "FAIL",
+            "dropped": [],
+            "note": r.reason + (f"; disagree: {r.cause}" if r.status == "disagree" else ""),
+        }
+        for r in run_conformance(robot)
+    ]
+    return {"robot": robot.name, "passed": all(r["passed"] for r in rows), "rows": rows}
+
+
 def plan(
     policy_dir: Path,
     targets,
@@ -237,11 +282,15 @@ def plan(
     if episodes < 1 or sweep_episodes < 1:
         raise StageError("--episodes and --sweep-episodes must be at least 1")
     _, contract = load_policy(policy_dir)
-    robot, task = check_contract(contract)
+    robot, task = check_contract(contract, policy_dir)
+    refuse_contract_mismatch(policy_dir)
+    if is_external(policy_dir) and targets is DEFAULT_TARGETS:
+        # A user's policy has no training config, so no training DR for mujoco-dr to draw from.
+        targets = tuple(t for t in targets if t != "mujoco-dr")
     domains = make_domains(targets, policy_dir, load_profiles(profiles_file))
     omitted = sweep_exclusions(robot, contract) if sweeps else {}
     sweep = sweep_domains(omitted) if sweeps else []
-    parity = parity_json(robot, run_parity(robot))
+    parity = interface_check(robot)
     if not parity["passed"] and not allow_parity_failure:
         failed = [f"{r['condition']} {r['check']} {'-'.join(r['pair'])}" for r in parity["rows"] if not r["passed"]]
         raise StageError(
@@ -263,7 +312,7 @@ def _single_thread() -> None:
 def _loaded(policy_dir: str) -> tuple[Policy, robots.Robot, Task]:
     """The policy, robot and task, loaded once per process."""
     policy, contract = load_policy(Path(policy_dir))
-    return (policy, *check_contract(contract))
+    return (policy, *check_contract(contract, Path(policy_dir)))
 
 
 def _run_domain(policy_dir: str, domain: Domain, n: int, seed: int, record: bool) -> dict:

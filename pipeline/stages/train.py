@@ -6,7 +6,7 @@ renamed at the end, so an interrupted run leaves nothing half written:
     policy.pt          TorchScript policy, observation normaliser inside (deterministic output)
     policy.onnx        the same policy in ONNX (input "obs")
     policy.json        the observation/action contract (memory included): all an evaluator needs
-    checkpoint.pt      rsl-rl checkpoint (for --resume)
+    checkpoint.pt      rsl-rl checkpoint (for --resume; read with torch.load(weights_only=True))
     train_log.parquet  one row per iteration
     tensorboard/       TensorBoard event files
     config.json        the resolved config
@@ -56,7 +56,8 @@ from pipeline.policy_io import NO_MEMORY, ContractError, Policy, PolicyContract,
 from pipeline.rollout import run_episodes, zero_action_policy
 from pipeline.sim import make_simulator
 from pipeline.tasks import Task, make_task
-from pipeline.train.rsl_rl_adapter import RslRlVecEnv, runner_config
+from pipeline.train.rsl_rl_adapter import CHECKPOINT_ERRORS, RslRlVecEnv, load_checkpoint, runner_config
+from robots.registry import save_policy_robot
 
 EVAL_SEED_OFFSET = 10_000
 """Evaluation episodes use seed + this, so they never coincide with training episodes."""
@@ -89,7 +90,7 @@ def _quiet_onnx_exporter():
 def evaluate_in_training_domain(config: Config, policy, episodes: int) -> dict:
     """Deterministic policy, ``episodes`` paired episodes (the same starts for the policy and for
     the zero-action baseline that defines score 0), training DR, a fixed evaluation seed."""
-    robot = robots.load(config.experiment.robot)
+    robot = robots.load(config.experiment.robot, config.experiment.robot_dir or None)
     task = make_task(config.experiment.task, robot)
     dr = config.randomization
     seed = config.experiment.seed + EVAL_SEED_OFFSET
@@ -232,7 +233,7 @@ def _set_up(config: Config, out_dir: Path, iterations: int, device: str, resume:
     """Seed, build the batched environment and the rsl-rl runner; load the checkpoint to resume."""
     seed = config.experiment.seed
     _seed_everything(seed)
-    robot = robots.load(config.experiment.robot)
+    robot = robots.load(config.experiment.robot, config.experiment.robot_dir or None)
     task = make_task(config.experiment.task, robot)
     contract = dataclasses.replace(task.contract(), memory=policy_memory(config.policy))
     sim = make_simulator("mujoco", robot, config.env.num_envs, threads=config.env.threads)
@@ -241,7 +242,11 @@ def _set_up(config: Config, out_dir: Path, iterations: int, device: str, resume:
         runner = OnPolicyRunner(venv, runner_config(config), log_dir=None, device=device)
     session = _Session(config, task, contract, venv, runner, iterations)
     if resume:
-        runner.load(str(out_dir / "checkpoint.pt"), map_location=device)
+        try:
+            load_checkpoint(runner, str(out_dir / "checkpoint.pt"), device)
+        except CHECKPOINT_ERRORS as exc:
+            why = (str(exc).splitlines() or [type(exc).__name__])[0][:160]
+            raise StageError(f"--resume: {out_dir / 'checkpoint.pt'} cannot be loaded ({why})") from None
         session.start_iteration = runner.current_learning_iteration
         session.previous_log = read_train_log(out_dir, required=False)
     return session
@@ -326,6 +331,8 @@ def _export(session: _Session, tmp: Path) -> TrainSummary:
         log = pd.concat([previous, log], ignore_index=True)
     write_train_log(tmp, log)
     write_train_config(tmp, config.to_dict())
+    if config.experiment.robot_dir:  # a robot outside robots/: the policy folder carries it
+        save_policy_robot(config.experiment.robot_dir, session.task.robot, tmp)
     evaluation = evaluate_in_training_domain(config, policy, config.train.eval_episodes)
     total = session.start_iteration + session.iterations
     summary = TrainSummary.from_dict(

@@ -13,7 +13,8 @@ import numpy as np
 
 from pipeline.policy_io import ObsTerm, PolicyContract
 from pipeline.sim import JointState
-from robots import Robot
+from pipeline.sim.base import FootContacts
+from robots import Robot, RobotError
 
 
 @dataclass(frozen=True)
@@ -25,17 +26,41 @@ class StepContext:
     """(N, G) per-episode goal (a reach target; empty for swing-up tasks)."""
     last_action: np.ndarray
     """(N, A) the previous policy action (normalised units)."""
+    step: np.ndarray | None = None
+    """(N,) control steps completed in each environment's episode (for a time-varying goal)."""
+    legged: LeggedSignals | None = None
+    """What a legged robot's task needs beyond the state (None for fixed-base robots)."""
+
+
+@dataclass(frozen=True)
+class LeggedSignals:
+    """Per control step, for N legged robots (feet in ``robot.feet`` order)."""
+
+    contacts: FootContacts
+    first_contact: np.ndarray
+    """(N, F) bool: the foot touched down at this step."""
+    air_time_s: np.ndarray
+    """(N, F) s: each foot's time in the air up to and including this step (at a touchdown, the
+    whole flight; the clock restarts after a step in contact)."""
+    prev_joint_vel: np.ndarray
+    """(N, J) joint velocities one control step earlier."""
+    prev_action: np.ndarray
+    """(N, A) the action before this step's."""
+    torque: np.ndarray
+    """(N, A) N m: the actuator torque of this step's command at its start (saturated)."""
 
 
 class Task(ABC):
     name: str = ""
     robot_name: str = ""
+    """The one robot this task is written for; '' for a generic task (any robot it accepts)."""
     episode_length_s: float = 5.0
     success_window_s: float = 1.0
     """Length of the final window used by success_mode 'final'."""
     success_mode: str = "final"
     """'final': in the success condition for the whole final window (and never failed);
-    'any': in the success condition at some step."""
+    'any': in the success condition at some step;
+    'mean': ran its whole length without failing, and ``episode_success`` of its metric means."""
     goal_size: int = 0
     encoder_term: str = ""
     """The observation term that is the joint-position reading (raw = q - offset, one value per
@@ -44,9 +69,16 @@ class Task(ABC):
     from joint positions (forward kinematics, say) sees the same error as the reading itself."""
 
     def __init__(self, robot: Robot):
-        if robot.name != self.robot_name:
-            raise ValueError(f"task '{self.name}' is written for robot '{self.robot_name}', not '{robot.name}'")
+        self.check_robot(robot)
         self.robot = robot
+
+    @classmethod
+    def check_robot(cls, robot: Robot) -> None:
+        """Raise RobotError naming why this task cannot drive ``robot`` (config validation calls it
+        before any training). A task with a ``robot_name`` is written for that robot alone; a generic
+        task (``robot_name`` '') adds what it needs of the description."""
+        if cls.robot_name and robot.name != cls.robot_name:
+            raise RobotError(f"task '{cls.name}' is written for robot '{cls.robot_name}', not '{robot.name}'")
 
     @property
     def episode_steps(self) -> int:
@@ -84,6 +116,24 @@ class Task(ABC):
     @abstractmethod
     def in_success(self, ctx: StepContext) -> np.ndarray:
         """(N,) whether the success condition holds at this step."""
+
+    # --- optional: what richer tasks (locomotion) add; the defaults add nothing
+
+    metric_names: tuple[str, ...] = ()
+    """Per-step quantities (``step_metrics``) whose episode means the environment reports."""
+
+    def privileged_terms(self, ctx: StepContext) -> np.ndarray | None:
+        """(N, P) raw values only the critic sees (beside the true parameters), or None."""
+        return None
+
+    def step_metrics(self, ctx: StepContext, action: np.ndarray) -> dict[str, np.ndarray]:
+        """Per step, (N,) each, keyed by ``metric_names``."""
+        return {}
+
+    def episode_success(self, means: dict[str, np.ndarray]) -> np.ndarray:
+        """success_mode 'mean': (N,) success of episodes that ran their length, from the episode
+        means of ``step_metrics``."""
+        raise NotImplementedError(f"task '{self.name}' has success_mode 'mean' but no episode_success")
 
     # --- derived
 

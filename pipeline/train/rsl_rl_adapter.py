@@ -1,7 +1,9 @@
 """The one place that speaks rsl-rl (5.5.1): its VecEnv interface and its runner config schema.
 
 rsl-rl's config schema changed across versions and the runner writes into the dict it is given,
-so ``runner_config`` builds a fresh dict for every runner from our frozen config.
+so ``runner_config`` builds a fresh dict for every runner from our frozen config. A checkpoint is
+read by ``load_checkpoint`` (``torch.load(weights_only=True)``), never by rsl-rl's ``runner.load``,
+which unpickles it (``weights_only=False``) and so would run code a crafted file carries.
 
 Memory (``[policy] memory``): a history policy is rsl-rl's ``MLPModel`` on the stacked observations
 (``RslRlVecEnv`` stacks them with the contract's ``ObservationHistory``, resetting an environment's
@@ -11,6 +13,8 @@ history when it resets); a gru/lstm policy is rsl-rl's ``RNNModel`` (``rnn_type`
 """
 
 from __future__ import annotations
+
+import pickle
 
 import numpy as np
 import torch
@@ -125,3 +129,20 @@ def runner_config(config: Config) -> dict:
                 "rnn_num_layers": memory.rnn_layers,
             }
     return cfg
+
+
+CHECKPOINT_ERRORS = (pickle.UnpicklingError, RuntimeError, EOFError, OSError, KeyError, TypeError, ValueError)
+"""What reading or applying a truncated, foreign or hostile checkpoint raises (``load_checkpoint``)."""
+
+
+def load_checkpoint(runner, path: str, device: str) -> None:
+    """``runner.load(path)`` without its unpickling: rsl-rl 5.5.1's ``OnPolicyRunner.load`` calls
+    ``torch.load(path, weights_only=False)``, which runs whatever code a crafted file carries. Here the
+    file is read with ``weights_only=True`` (tensors, containers and numbers only: rsl-rl's own
+    checkpoints are nothing more) and applied as ``runner.load`` would: every model and optimizer
+    state, and the iteration count. Raises one of CHECKPOINT_ERRORS on a file it cannot use."""
+    loaded = torch.load(path, weights_only=True, map_location=device)
+    if not isinstance(loaded, dict):
+        raise TypeError(f"a checkpoint is a dict, got {type(loaded).__name__}")
+    runner.alg.load(loaded, None, True)
+    runner.current_learning_iteration = int(loaded["iter"])

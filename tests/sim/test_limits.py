@@ -81,11 +81,13 @@ def test_panda_joints_do_not_run_away_under_the_torque_speed_limit(profile, kind
     limit (moderate, +-1 rad) and 15-19x (severe, every target), against 1.6-7x without any limit
     (moderate at +0.3 rad, where no joint passes the zero-torque speed, passes on HEAD too).
 
-    The issue's acceptance figure, max |v| / URDF velocity limit, is printed (pytest -s). It is
-    below 1.5 for severe at +0.3 rad only: moderate's zero-torque speed is 2x the URDF limit (by its
-    torque_speed_limit = 2), its 10 ms motor lag overshoots the light joint 7 to 1.7x at +0.3 rad
-    (1.7x with the limit off as well), and at +-1 rad coupling through the arm carries the light
-    wrist joints past their own motors' speed (severe 1.5-1.6x, moderate 2.5-2.8x)."""
+    The acceptance figure, max |v| / URDF velocity limit, is printed (pytest -s) and, at the probe
+    that found the run-away (a constant +0.3 rad target), must stay below 1.5 (3): measured moderate
+    1.34 (joint 7, its 10 ms motor lag overshooting up to the 1.25x zero-torque speed), severe 1.07.
+    With moderate's former zero-torque speed of 2x the URDF limit it was 1.72 (fails (3)). For the
+    policy's extremes (+-1 rad on every joint at once) gravity and the arm's coupling carry joints
+    past their own motor's zero-torque speed, where the back-EMF brakes only in proportion
+    (moderate 1.6-1.8x, severe 1.4-1.6x): asserted by (2) only."""
     world = PROFILES[profile]
     unlimited = replace(world, proxy=replace(world.proxy, torque_speed_limit=0.0))
     target = _targets(kind)
@@ -98,6 +100,8 @@ def test_panda_joints_do_not_run_away_under_the_torque_speed_limit(profile, kind
     )
     assert limited_peak.max() <= 1.02 * unlimited_peak.max()
     assert np.all(limited_peak < 2.0 * zero_torque_speed), limited_peak
+    if kind == "+0.3 rad":
+        assert limited_peak.max() < 1.5, limited_peak
 
 
 # --- joint limits
