@@ -15,7 +15,7 @@ ROBOTS := cartpole acrobot panda
 LEGGED_ROBOTS := go1
 RUNS := runs
 
-.PHONY: help venv test lint format parity conformance train sweep evaluate report pipeline view regress baseline clean bench-train bench-eval bench-contact bench-memory
+.PHONY: help venv test lint format parity conformance train sweep evaluate report calibrate pipeline view regress baseline clean bench-train bench-eval bench-contact bench-memory
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -90,6 +90,42 @@ sweep: $(RUN)/sweep/summary.json ## DR levels x seeds for EXP into runs/EXP/swee
 evaluate: $(RUN)/eval/summary.json ## evaluate EXP's policy in every target into runs/EXP/eval
 report: $(RUN)/report/index.html ## HTML report + Rerun recording of EXP into runs/EXP/report
 
+# Real-to-sim calibration of EXP's robot (fixed-base): record excitation logs in the proxy at
+# PROFILE, calibrate MuJoCo to them, retrain EXP's config on the calibrated nominal (the config
+# written beside the fit: EXP's own plus [randomization] nominal = "calibration/params.json", named
+# EXP-calibrated-PROFILE), evaluate that policy, and report the evaluation with the calibration.
+PROFILE ?= moderate
+CALIB := $(RUNS)/calib/$(EXP)-$(PROFILE)
+CALIB_ROBOT = $(shell sed -n 's/^robot *= *"\(.*\)".*/\1/p' $(CONFIG) | head -n 1)
+CALIB_CODE := $(SIM_CODE) $(wildcard pipeline/calibration/*.py pipeline/stages/record.py pipeline/stages/calibrate.py)
+
+$(CALIB)/logs/log.json: $(STAMP) $(CONFIG) $(CALIB_CODE)
+	rm -rf $(CALIB)/logs
+	$(PY) -m pipeline record --robot $(CALIB_ROBOT) --profile $(PROFILE) --out $(CALIB)/logs
+
+$(CALIB)/calibration/params.json: $(CALIB)/logs/log.json
+	rm -rf $(CALIB)/calibration
+	$(PY) -m pipeline calibrate --robot $(CALIB_ROBOT) --logs $(CALIB)/logs --out $(CALIB)/calibration
+
+$(CALIB)/config.toml: $(CONFIG) $(CALIB)/calibration/params.json
+	awk -v suffix="-calibrated-$(PROFILE)" '/^\[/ {section = $$0} \
+		section == "[experiment]" && /^name *=/ {sub(/" *$$/, suffix "\"")} {print} \
+		section == "[randomization]" && /^\[randomization\]/ {print "nominal = \"calibration/params.json\""; done = 1} \
+		END {if (!done) print "[randomization]\nnominal = \"calibration/params.json\""}' $(CONFIG) > $@
+
+$(CALIB)/policy/summary.json: $(CALIB)/config.toml $(TRAIN_CODE)
+	rm -rf $(CALIB)/policy
+	$(PY) -m pipeline train --config $< --out $(CALIB)/policy
+
+$(CALIB)/eval/summary.json: $(CALIB)/policy/summary.json $(EVAL_CODE)
+	rm -rf $(CALIB)/eval
+	$(PY) -m pipeline evaluate --policy $(CALIB)/policy --out $(CALIB)/eval
+
+$(CALIB)/report/index.html: $(CALIB)/eval/summary.json $(REPORT_CODE)
+	$(PY) -m pipeline report --in $(CALIB)/eval $(CALIB)/calibration --out $(CALIB)/report
+
+calibrate: $(CALIB)/report/index.html ## record -> calibrate -> train on the calibrated nominal -> evaluate -> report (EXP, PROFILE; runs/calib/EXP-PROFILE)
+
 pipeline: parity report ## run the default experiment end to end: parity, train, sweep, evaluate, report
 	@echo "pipeline done. Report: $(abspath $(RUN)/report/index.html)"
 	@echo "Recording: $(RUN)/report/recording.rrd (make view)"
@@ -107,8 +143,9 @@ view: $(RUN)/report/index.html ## open EXP's recording in the Rerun viewer (the 
 # source success, below its train.success_threshold, so `pipeline baseline` refuses it and a
 # baseline with a floor of 0 could never fail. Tracked by the acrobot-learning issue; add it back
 # here once its training reaches the threshold.
-# go1 is not gated: it has no task yet (quadruped locomotion is the next issue); its contact
-# conformance (make conformance) is its interface check until then.
+# go1 is not gated yet: its task (quadruped_velocity, pipeline/configs/go1.toml) trains and evaluates
+# end to end, but no training short enough for CI reaches its success threshold, so `pipeline
+# baseline` would refuse it. Its contact conformance (make conformance) is its interface check.
 REGRESS_ROBOTS := cartpole panda
 REGRESS := $(RUNS)/regress
 REGRESS_EVAL_ARGS := --episodes 50 --no-sweeps --seed 0

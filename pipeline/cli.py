@@ -118,8 +118,34 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             f"{name:<18} score {t['mean_score']['value']:.2f}  gap {gap['value']:+.3f} "
             f"[{gap['ci_low']:+.3f}, {gap['ci_high']:+.3f}]  success {t['success']['value']:.0%}"
         )
+        if t.get("metrics"):
+            print(f"{'':<18} {_metrics_line(t['metrics'], summary['metric_definitions'])}")
+    if summary.get("first_break"):
+        print(_first_break_line(summary["first_break"]))
     print(f"-> {args.out}")
     return 0
+
+
+def _metrics_line(values: dict, definitions: dict) -> str:
+    """A target's evaluation metrics: value (difference from the source) each, in the task's units."""
+    parts = []
+    for name, m in values.items():
+        value, diff, unit = m["value"]["value"], m["difference"]["value"], definitions[name]["unit"]
+        if definitions[name]["summary"] == "share":
+            parts.append(f"{name} {value:.0%} ({diff:+.0%})")
+        else:
+            parts.append(f"{name} {value:.3g} {unit} ({diff:+.3g})")
+    return "  ".join(parts)
+
+
+def _first_break_line(first: dict) -> str:
+    """Which robustness sweep breaks the policy first (``FirstBreak``)."""
+    if first["parameter"] is None:
+        return f"breaks first: none of the {len(first['rescaled'])} sweeps breaks within its grid"
+    return (
+        f"breaks first: {first['parameter']} at {first['breaking_point']:g} "
+        f"({first['rescaled_severity']:.2f} of its grid; first in {first['first_share']:.0%} of resamples)"
+    )
 
 
 def _ci(estimate: dict | None, spec: str) -> str:
@@ -490,6 +516,72 @@ def _add_contract_check_parser(sub) -> None:
     p.set_defaults(func=cmd_contract_check)
 
 
+def cmd_record(args: argparse.Namespace) -> int:
+    import robots
+    from pipeline.stages.evaluate import load_profiles
+    from pipeline.stages.record import record
+
+    robot = robots.resolve(args.robot, args.urdf, args.repair)
+    profiles = load_profiles(args.profiles)
+    if args.profile not in profiles:
+        raise ParamError(f"--profile: unknown profile {args.profile!r} (known: {', '.join(profiles)})")
+    record(robot, profiles[args.profile], args.out, args.backend, args.runs, args.heldout, args.duration, args.seed)
+    runs = f"{args.runs} + {args.heldout} held-out runs"
+    print(f"recorded {runs} of {robot.name} ({args.backend}, {args.profile}) -> {args.out}")
+    return 0
+
+
+def _add_record_parser(sub) -> None:
+    p = sub.add_parser("record", help="log chirp/multisine excitation runs of a fixed-base robot (for calibrate)")
+    _add_robot_args(p)
+    p.add_argument("--profile", default="moderate", help="reality profile of the recorded world (default moderate)")
+    p.add_argument("--profiles", type=Path, metavar="FILE", help="TOML with extra [[profile]] reality profiles")
+    p.add_argument("--backend", default="proxy", choices=("proxy", "mujoco", "pybullet", "pinocchio"))
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output log folder (must not exist)")
+    p.add_argument("--runs", type=int, default=4, help="training runs, chirp and multisine alternately (default 4)")
+    p.add_argument("--heldout", type=int, default=2, help="held-out runs (default 2)")
+    p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds per run (default 10)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_record)
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import robots
+    from pipeline.stages.calibrate import calibrate
+
+    robot = robots.resolve(args.robot, args.urdf, args.repair)
+    groups = tuple(g.strip() for g in args.fit.split(",") if g.strip())
+    s = calibrate(
+        robot, args.logs, args.out, groups, args.horizon, args.heldout_horizon, args.max_delay, args.iterations
+    )
+    print(f"fit {len(s['parameters'])} parameters in {s['fit_wall_s']:.0f} s; delay {s['delay_steps']} control steps")
+    for row in s["parameters"]:
+        ci = f"[{row['ci_low']:.4g}, {row['ci_high']:.4g}]" if row["identified"] else "[not identified]"
+        truth = f"  truth {row['truth']:.4g}" if "truth" in row else ""
+        print(f"  {row['key']:<40} {row['value']:.4g} {ci}{truth}")
+    if "heldout" in s:
+        h = s["heldout"]
+        before, after = h["nominal"]["normalised"], h["calibrated"]["normalised"]
+        print(f"held-out normalised RMSE: nominal {before:.3f} -> calibrated {after:.3f}")
+    print(f"-> {args.out}")
+    return 0
+
+
+def _add_calibrate_parser(sub) -> None:
+    from pipeline.calibration.fit import GROUPS
+
+    p = sub.add_parser("calibrate", help="fit physical parameters (relative to nominal) to joint logs in MuJoCo")
+    _add_robot_args(p)
+    p.add_argument("--logs", required=True, type=Path, metavar="DIR", help="a log folder (log.json, train/, heldout/)")
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (must not exist)")
+    p.add_argument("--fit", default=",".join(GROUPS), help=f"parameter groups, comma-separated ({', '.join(GROUPS)})")
+    p.add_argument("--horizon", type=float, default=0.5, metavar="S", help="multiple-shooting window (default 0.5 s)")
+    p.add_argument("--heldout-horizon", type=float, default=1.0, metavar="S", help="held-out prediction window (1 s)")
+    p.add_argument("--max-delay", type=int, default=3, help="largest command delay tried, control steps (default 3)")
+    p.add_argument("--iterations", type=int, default=20, help="Levenberg-Marquardt iterations at most (default 20)")
+    p.set_defaults(func=cmd_calibrate)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m pipeline",
@@ -507,6 +599,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_regress_parser(sub)
     _add_baseline_parser(sub)
     _add_contract_check_parser(sub)
+    _add_record_parser(sub)
+    _add_calibrate_parser(sub)
     return parser
 
 

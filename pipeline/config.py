@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from randomization.distributions import DomainRandomization, resolve
+from randomization.nominal import read_nominal
+from randomization.params import ParamError, PhysicsParams
 from robots.tomlfile import read_toml
 
 
@@ -126,6 +128,19 @@ class SweepConfig:
 
 
 @dataclass(frozen=True)
+class CalibratedNominal:
+    """A calibrated training nominal (``[randomization] nominal``)."""
+
+    path: str
+    """The PhysicsParams JSON it was read from, absolute."""
+    params: PhysicsParams
+    """Its parameters, relative to the URDF nominal."""
+
+    def to_dict(self) -> dict:
+        return {"path": self.path, "params": self.params.to_dict()}
+
+
+@dataclass(frozen=True)
 class Config:
     experiment: ExperimentConfig
     randomization: DomainRandomization = field(default_factory=DomainRandomization)
@@ -137,11 +152,19 @@ class Config:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     sweep: SweepConfig = field(default_factory=SweepConfig)
+    nominal: CalibratedNominal | None = None
+    """The training nominal, from ``[randomization] nominal = "params.json"`` (a PhysicsParams JSON
+    as ``calibrate`` writes it, relative to the config file): every episode's DR draw is composed
+    onto it (``randomization.nominal``), and evaluate's source and mujoco-dr domains are that world. None (the key absent): the URDF nominal, today's code path."""
 
     def to_dict(self) -> dict:
         """The resolved config as data; ``randomization`` is ``{field: [low, high]}`` for every field;
-        ``experiment.robot_dir`` only when set, so a config of a registered robot is stored as before."""
+        ``experiment.robot_dir`` only when set, so a config of a registered robot is stored as before;
+        ``nominal`` (its file and parameters, so the policy folder needs no other file) only when set."""
         data = dataclasses.asdict(self)
+        del data["nominal"]
+        if self.nominal is not None:
+            data["nominal"] = self.nominal.to_dict()
         if not self.experiment.robot_dir:
             del data["experiment"]["robot_dir"]
         data["randomization"] = self.randomization.to_dict()
@@ -338,10 +361,40 @@ def _robot_dir_from(config: Config, folder: Path) -> Config:
     return dataclasses.replace(config, experiment=dataclasses.replace(config.experiment, robot_dir=resolved))
 
 
+def _split_nominal(data: dict) -> tuple[dict, object]:
+    """The TOML data without ``randomization.nominal``, and that value (None when absent)."""
+    if "nominal" in data:
+        raise ConfigError('nominal: unknown key (a calibrated nominal is [randomization] nominal = "params.json")')
+    table = data.get("randomization")
+    if not isinstance(table, dict) or "nominal" not in table:
+        return data, None
+    rest = {k: v for k, v in table.items() if k != "nominal"}
+    return {**data, "randomization": rest}, table["nominal"]
+
+
+def _with_nominal(config: Config, value: object, folder: Path) -> Config:
+    """``config`` with ``[randomization] nominal`` read (relative to the config's folder), strictly."""
+    import robots
+
+    if value is None:
+        return config
+    if not isinstance(value, str) or not value:
+        raise ConfigError(f"randomization.nominal: expected the path of a params.json, got {value!r}")
+    file = (folder / value).resolve()
+    e = config.experiment
+    try:
+        params = read_nominal(file, robots.load(e.robot, e.robot_dir or None))
+    except ParamError as exc:
+        raise ConfigError(f"randomization.nominal: {exc}") from None
+    return dataclasses.replace(config, nominal=CalibratedNominal(str(file), params))
+
+
 def load_config(path: str | Path) -> Config:
     path = Path(path)
     data = read_toml(path, ConfigError, missing="no such config file")
     try:
-        return validate(_robot_dir_from(from_dict(Config, data), path.parent))
+        data, nominal = _split_nominal(data)
+        config = validate(_robot_dir_from(from_dict(Config, data), path.parent))
+        return _with_nominal(config, nominal, path.parent)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None

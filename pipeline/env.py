@@ -42,6 +42,9 @@ class StepResult:
     """Statistics of the episodes that ended this step: return, length, success, diverged."""
     joint_pos: np.ndarray
     """(N, J) canonical joint positions this step reached, before finished envs were reset."""
+    base: BaseState | None = None
+    """The floating base's pose and twist this step reached, before finished envs were reset (a copy;
+    None for a fixed-base robot). The step's foot contacts are ``TaskEnv.legged.contacts``."""
 
 
 def _finite_base(base: BaseState | None) -> BaseState | None:
@@ -65,11 +68,15 @@ class TaskEnv:
         randomization: DomainRandomization,
         seed: int,
         loop: LoopTerms = NO_LOOP_TERMS,
+        slow_metrics: bool = False,
     ):
         """``randomization``: what each reset draws (physics through ``sim.set_params``, latency,
         noise and bias scales, pushes). ``loop``: a fixed world's control-loop terms (latency,
-        jitter, noise, bias, quantisation), added on top of the draws; none by default."""
+        jitter, noise, bias, quantisation), added on top of the draws; none by default.
+        ``slow_metrics``: also compute the task's ``slow_metric_names`` every step (evaluation only:
+        foot slip costs forward kinematics per environment)."""
         self.task, self.sim, self.dr, self.loop = task, sim, randomization, loop
+        self.slow_metrics = slow_metrics
         self.robot = task.robot
         self.contract = task.contract()
         self.n = sim.num_envs
@@ -93,7 +100,8 @@ class TaskEnv:
         self.success_run = np.zeros(n, dtype=np.int64)
         """Consecutive steps in the success condition, ending at the current step."""
         self.succeeded = np.zeros(n, dtype=bool)
-        self._metric_sums = {name: np.zeros(n) for name in task.metric_names}
+        names = (*task.metric_names, *(task.slow_metric_names if slow_metrics else ()))
+        self._metric_sums = {name: np.zeros(n) for name in names}
         self._legged = self.robot.floating_base and bool(self.robot.feet)
         self.air_time_s = np.zeros((n, len(self.robot.feet)))
         self.legged: LeggedSignals | None = None
@@ -286,6 +294,9 @@ class TaskEnv:
         failed = self.task.failed(ctx) | diverged
         for name, value in self.task.step_metrics(ctx, action).items():
             self._metric_sums[name] += value
+        if self.slow_metrics:
+            for name, value in self.task.slow_step_metrics(ctx, action).items():
+                self._metric_sums[name] += value
         self.step_count += 1
         self.episode_return += reward
         inside = self.task.in_success(ctx) & ~failed
@@ -305,6 +316,7 @@ class TaskEnv:
         else:
             success = time_out & (self.success_run >= self.task.success_window_steps)
         reached = self.state.joint_pos.copy()
+        reached_base = None if self.state.base is None else self.state.base.take(self._envs)  # a copy: reset overwrites
         episodes = {
             "env": ids,
             "return": self.episode_return[ids].copy(),
@@ -315,4 +327,4 @@ class TaskEnv:
         }
         self.reset(ids)
         obs, privileged = self.observe()
-        return StepResult(obs, privileged, reward, failed, time_out, episodes, reached)
+        return StepResult(obs, privileged, reward, failed, time_out, episodes, reached, reached_base)

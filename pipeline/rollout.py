@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.env import NO_LOOP_TERMS, TaskEnv
+from pipeline.env import NO_LOOP_TERMS, StepResult, TaskEnv
 from pipeline.policy_io import Policy, reset_memory
 from pipeline.sim import Simulator
 from pipeline.tasks import Task
+from pipeline.tasks.base import LeggedSignals
 from randomization import DomainRandomization
 from randomization.profiles import LoopTerms
 
@@ -27,25 +28,30 @@ def run_episodes(
     policy: Policy,
     loop: LoopTerms = NO_LOOP_TERMS,
     record: bool = False,
+    slow_metrics: bool = False,
 ) -> dict[str, np.ndarray]:
     """One episode in each of sim.num_envs environments.
 
     Returns per episode: return, length, success, diverged, termination (one of TERMINATIONS),
     torque_saturation (fraction of control steps with an actuator at its limit), action_smoothness
-    (mean |a_t - a_t-1|), and the episode mean of each of the task's ``metric_names`` as
-    ``metric/<name>``; with ``record``, also start (JointState), joint_pos (T, N, J), actions
-    (T, N, A) and reward (T, N), each at the state a step reached. Steps past an episode's length
-    belong to the next episode of that environment (it resets itself); cut them at ``length``.
+    (mean |a_t - a_t-1|), and the episode mean of each of the task's ``metric_names`` (with
+    ``slow_metrics``, also of its ``slow_metric_names``: evaluation only) as ``metric/<name>``; with ``record``, also start (JointState), joint_pos (T, N, J), actions
+    (T, N, A) and reward (T, N), each at the state a step reached, and for a floating-base robot
+    base_pos_w (T, N, 3) m, base_quat_wxyz (T, N, 4) (``BaseState``'s conventions), foot_force_n
+    (T, N, F) N and foot_contact (T, N, F) bool (``FootContacts``, feet in ``robot.feet`` order).
+    Steps past an episode's length belong to the next episode of that environment (it resets
+    itself); cut them at ``length``.
     """
-    env = TaskEnv(task, sim, randomization, seed, loop)
+    env = TaskEnv(task, sim, randomization, seed, loop, slow_metrics)
     n = env.n
     out = {key: np.zeros(n, dtype=dtype) for key, dtype in _EPISODE_FIELDS.items()}
-    metrics = tuple(f"metric/{name}" for name in task.metric_names)
+    names = (*task.metric_names, *(task.slow_metric_names if slow_metrics else ()))
+    metrics = tuple(f"metric/{name}" for name in names)
     out |= {key: np.zeros(n) for key in metrics}
     saturated = np.zeros(n)
     smoothness = np.zeros(n)
     finished = np.zeros(n, dtype=bool)
-    positions, actions, rewards = [], [], []
+    positions, actions, rewards, bases = [], [], [], []
     obs, _ = env.observe()
     reset_memory(policy)  # a new batch: nothing from an earlier run (a cached policy) carries over
     start = env.state
@@ -63,6 +69,7 @@ def run_episodes(
         if record:
             positions.append(result.joint_pos)
             rewards.append(result.reward.copy())
+            bases.append(_floating_base_record(result, env.legged))
         ids = result.episodes["env"]
         first = ~finished[ids]
         for key in ("return", "length", "success", "diverged", *metrics):
@@ -81,6 +88,20 @@ def run_episodes(
         out["joint_pos"] = np.array(positions)
         out["actions"] = np.array(actions)
         out["reward"] = np.array(rewards)
+        out |= {key: np.array([step[key] for step in bases]) for key in (bases[0] if bases else ())}
+    return out
+
+
+def _floating_base_record(result: StepResult, legged: LeggedSignals | None) -> dict[str, np.ndarray]:
+    """A floating-base step's base pose and foot contacts for a recording ({} for a fixed base), at the
+    state the step reached: ``result.base`` is a copy taken before finished envs reset, and a reset
+    leaves ``env.legged`` (the step's contacts) alone."""
+    if result.base is None:
+        return {}
+    out = {"base_pos_w": result.base.pos_w, "base_quat_wxyz": result.base.quat_wxyz}
+    if legged is not None:
+        contacts = legged.contacts
+        out |= {"foot_force_n": contacts.normal_force_n.copy(), "foot_contact": contacts.in_contact.copy()}
     return out
 
 

@@ -346,6 +346,13 @@ ROBUSTNESS_GRID: dict[str, tuple[float, ...]] = {
     "noise_scale": (0.0, 1.0, 2.0, 4.0, 8.0),
     "torque_limit_scale": (1.0, 0.9, 0.75, 0.6, 0.4),
     "pd_gain_error": (0.0, -0.1, -0.2, -0.35, -0.5),
+    # Ground terms: legged robots only (LEGGED_ONLY_SWEEPS). Foot-ground mu x (1 + error): 1.0 ->
+    # 0.1 on the Go1 (nominal mu 1.0); tiles up to +-6 cm: neighbouring tiles differ by up to 12 cm,
+    # 0.44 x the Go1's 0.274 m stand height.
+    "ground_friction_error": (0.0, -0.25, -0.5, -0.75, -0.9),
+    "ground_step_height_m": (0.0, 0.01, 0.02, 0.04, 0.06),
 }
 """Per-parameter severities for robustness sweeps (each pushed alone over the nominal profile).
 The first entry is the nominal value."""
+LEGGED_ONLY_SWEEPS = ("ground_friction_error", "ground_step_height_m")
+"""Sweeps of the ground under the feet: nothing for them to act on in a fixed-base robot."""

@@ -20,7 +20,7 @@ from pathlib import Path
 from pipeline.artifacts import BASELINES_DIR, atomic_output, baseline_path, read_baseline
 from pipeline.gate import GateResult, compare
 from pipeline.metrics import BREAKING_FRACTION
-from reports import figures, tables
+from reports import calibration, figures, tables
 from reports.inputs import Evaluation, ReportError, ReportInput, load_input
 from reports.render import figure_json, render
 
@@ -67,6 +67,7 @@ def _figures(
         optional["memory"] = figures.memory(memory[0])
     if traced is not None:
         optional["trajectories"] = figures.trajectories(traced, TRAJECTORY_EPISODE)
+        optional["gait"] = figures.gait(traced, TRAJECTORY_EPISODE)  # legged robots only
     figs.update({k: v for k, v in optional.items() if v is not None})
     return figs
 
@@ -85,13 +86,18 @@ def _recording(traced: Evaluation | None, folder: Path) -> str:
     return RECORDING
 
 
-def _page(inputs: list[Path], loaded: list[ReportInput], traced: Evaluation | None, gates: dict, **context) -> str:
-    """index.html; ``context``: the headline, the gates' baseline paths and the recording's name."""
+def _page(
+    inputs: list[Path], loaded: list[ReportInput], traced: Evaluation | None, gates: dict, calibrations=(), **context
+) -> str:
+    """index.html; ``context``: the headline, the gates' baseline paths and the recording's name;
+    ``calibrations``: the "Calibration" section's folders (none: no section)."""
     evaluations = [e for i in loaded for e in i.evaluations]
     parity, parity_path = tables.parity_rows(evaluations)
     episodes = tables.episode_records(evaluations)
     memory = tables.memory_tables(loaded)
     figs = _figures(loaded, evaluations, traced, memory)
+    overlays = {f"calibration-{i}": calibration.overlay(c) for i, c in enumerate(calibrations)}
+    figs.update({name: fig for name, fig in overlays.items() if fig is not None})
     return render(
         "index.html.j2",
         title=", ".join(dict.fromkeys(i.name for i in loaded)),
@@ -115,8 +121,23 @@ def _page(inputs: list[Path], loaded: list[ReportInput], traced: Evaluation | No
         memory_sweeps=memory,
         episode_domains=sorted({r["domain"] for r in episodes}),
         provenance=tables.provenance(evaluations),
+        calibrations=calibration.context(list(calibrations)),
         **context,
     )
+
+
+def _calibrations(inputs: list[Path], loaded: list[ReportInput]) -> list[calibration.Calibration]:
+    """Calibrate folders given as inputs, then those the evaluated policies were trained on (one each)."""
+    given = [calibration.read_calibration(Path(p)) for p in inputs if calibration.is_calibration(Path(p))]
+    linked = calibration.of_evaluations([e for i in loaded for e in i.evaluations])
+    out = []
+    for c in given + linked:
+        same = next((i for i, o in enumerate(out) if o.path.resolve() == c.path.resolve()), None)
+        if same is None:
+            out.append(c)
+        else:  # given and linked: one section naming the policies trained on it
+            out[same] = dataclasses.replace(out[same], used_by=out[same].used_by + c.used_by)
+    return out
 
 
 def report(
@@ -125,17 +146,28 @@ def report(
     baselines_dir: Path | None = BASELINES_DIR,
     recording: bool = True,
 ) -> Path:
-    """Build the report of ``inputs`` (evaluate or sweep folders) into ``out_dir``; returns index.html."""
+    """Build the report of ``inputs`` (evaluate or sweep folders, and calibrate folders for the
+    "Calibration" section: ``reports.calibration``) into ``out_dir``; returns index.html."""
     if not inputs:
         raise ReportError("no input folder given")
-    loaded = [load_input(Path(p)) for p in inputs]
+    loaded = [load_input(Path(p)) for p in inputs if not calibration.is_calibration(Path(p))]
+    calibrations = _calibrations(inputs, loaded)
     gates, gate_paths = _gates(loaded, baselines_dir)
     headline = tables.headline(loaded, gates)
     # The trajectories of the first policy that has them (an evaluate input before sweep cells).
     traced = next((e for i in loaded for e in i.evaluations if e.trajectories is not None), None)
     with atomic_output(Path(out_dir), replace=True) as tmp:
         recording_name = _recording(traced, tmp) if recording else ""
-        html = _page(inputs, loaded, traced, gates, headline=headline, gate_paths=gate_paths, recording=recording_name)
+        html = _page(
+            inputs,
+            loaded,
+            traced,
+            gates,
+            calibrations,
+            headline=headline,
+            gate_paths=gate_paths,
+            recording=recording_name,
+        )
         (tmp / "index.html").write_text(html, encoding="utf-8")
         (tmp / "report.json").write_text(
             json.dumps(

@@ -13,6 +13,7 @@ import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
 from pipeline.artifacts import ACTION_PREFIX, JOINT_POSITION_PREFIX, TRAIN_LOG_EVAL_COLUMN
+from pipeline.artifacts.evaluation import foot_contact_column, trajectory_feet
 from pipeline.metrics import BREAKING_FRACTION, crossed_interval, robustness_curve, robustness_summary
 from reports.inputs import Evaluation, ReportInput
 
@@ -425,4 +426,70 @@ def trajectories(evaluation: Evaluation, episode: int = 0) -> go.Figure | None:
             )
     fig.update_xaxes(title_text="time (s)", row=len(series), col=1)
     fig.update_layout(**LAYOUT, height=170 * len(series) + 100)
+    return fig
+
+
+def contact_intervals(time_s: np.ndarray, contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(start, end) in s of each run of steps in contact; step k lasts from ``time_s[k] - dt`` to
+    ``time_s[k]`` (a trajectory's time is that of the state the step reached)."""
+    time_s, contact = np.asarray(time_s, float), np.asarray(contact, bool)
+    if not contact.size:
+        return np.zeros(0), np.zeros(0)
+    dt = float(np.median(np.diff(time_s))) if time_s.size > 1 else float(time_s[0])
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], contact.astype(np.int8), [0]])))
+    on, off = edges[::2], edges[1::2]
+    return time_s[on] - dt, time_s[off - 1]
+
+
+def _gait_title(domain: str, contacts: np.ndarray, reference: np.ndarray | None) -> str:
+    """A panel's title: the domain, its duty factor (share of foot-steps in contact) and, against the
+    source, the share of foot-steps whose contact state agrees (over the steps both ran)."""
+    title = f"{esc(domain)}: in contact {contacts.mean():.0%} of foot-steps"
+    if reference is not None:
+        n = min(len(reference), len(contacts))
+        title += f", agrees with the source on {(reference[:n] == contacts[:n]).mean():.0%}" if n else ""
+    return title
+
+
+def gait(evaluation: Evaluation, episode: int = 0) -> go.Figure | None:
+    """The contact schedule of one paired episode of a legged robot: a panel per domain, a row per foot,
+    a bar wherever the foot is in contact, on one time axis (None without foot-contact columns)."""
+    table = evaluation.trajectories
+    feet = trajectory_feet(table) if table is not None else []
+    if not feet:
+        return None
+    table = table[table["episode"] == episode]
+    groups = list(table.groupby("domain", sort=False))
+    if not groups:
+        return None
+    columns = [foot_contact_column(f) for f in feet]
+    flags = {domain: rows.sort_values("step")[columns].to_numpy(bool) for domain, rows in groups}
+    reference = flags[groups[0][0]]
+    titles = [_gait_title(d, flags[d], None if d == groups[0][0] else reference) for d, _ in groups]
+    fig = make_subplots(
+        rows=len(groups), cols=1, shared_xaxes=True, subplot_titles=titles, vertical_spacing=0.25 / len(groups)
+    )
+    for d, (domain, rows) in enumerate(groups):
+        time_s = rows.sort_values("step")["time_s"].to_numpy(float)
+        for f, foot in enumerate(feet):
+            start, end = contact_intervals(time_s, flags[domain][:, f])
+            fig.add_trace(
+                go.Bar(
+                    base=start,
+                    x=end - start,
+                    y=[esc(foot)] * len(start),
+                    orientation="h",
+                    width=0.7,
+                    marker={"color": _color(d), "line": {"width": 0}},
+                    name=esc(domain),
+                    legendgroup=esc(domain),
+                    showlegend=f == 0,
+                    hovertemplate=f"{esc(domain)} {esc(foot)}: contact %{{base:.2f}} s for %{{x:.2f}} s<extra></extra>",
+                ),
+                row=d + 1,
+                col=1,
+            )
+        fig.update_yaxes(categoryorder="array", categoryarray=[esc(f) for f in feet][::-1], row=d + 1, col=1)
+    fig.update_xaxes(title_text="time (s)", row=len(groups), col=1)
+    fig.update_layout(**LAYOUT, height=40 * len(feet) * len(groups) + 60 * len(groups) + 80, barmode="overlay")
     return fig

@@ -39,10 +39,13 @@ pose while the others play on. Collision geometry is dropped: it duplicates the 
 from __future__ import annotations
 
 import argparse
+import functools
 import os
+import tempfile
 import uuid
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +57,10 @@ from rerun.urdf import UrdfJoint, UrdfTree
 from pipeline.artifacts import ACTION_PREFIX as A
 from pipeline.artifacts import EVALUATION_SUMMARY, TRAJECTORIES, read_evaluation_summary, read_trajectories
 from pipeline.artifacts import JOINT_POSITION_PREFIX as Q
+from pipeline.artifacts.evaluation import BASE_POSE_COLUMNS, FOOT_FORCE_PREFIX, trajectory_feet
+from reports.meshes import MeshError, TriangleMesh, read_collada, thinned
 from robots.geometry import MOVABLE_JOINT_TYPES, axis_angle_matrices, parse_numbers, rpy_to_matrix_expanded
+from robots.urdf import RobotError, resolve_mesh_path
 
 MIN_SPACING_M = 1.0
 # Tableau-10: distinct at a glance, and the same colour marks a domain in every plot and label.
@@ -72,6 +78,44 @@ PALETTE_RGB = [
 ]
 
 
+@dataclass(frozen=True)
+class MeshVisual:
+    link: str
+    name: str
+    """Entity path part: ``mesh_<index of the visual in its link>``."""
+    mesh: TriangleMesh
+    """In the link frame (the visual's origin and scale applied)."""
+    normals: np.ndarray
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One recording's content: the rows to replay, and how the robot copies are drawn and placed."""
+
+    table: pd.DataFrame
+    """The trajectory rows recorded, sorted by domain, episode and step."""
+    tree: UrdfTree
+    q_joints: list[str]
+    a_joints: list[str]
+    feet: list[str]
+    """Feet with contact columns (a legged evaluation), in column order."""
+    domains: list[str]
+    episode_ids: list
+    urdf_path: Path
+    """The URDF Rerun's loader reads: ``robot.urdf`` with its mesh paths resolved, COLLADA visuals out."""
+    meshes: list[MeshVisual]
+    """The COLLADA visuals, thinned, logged by us."""
+    floating: bool
+    """The table holds a floating base's pose (``BASE_POSE_COLUMNS``): the root frame moves per step."""
+    spacing_m: float
+    """Distance between neighbouring copies along +y."""
+    lo_m: np.ndarray
+    """Lower corner of the first copy's bounds over the recording (base motion included), m."""
+    hi_m: np.ndarray
+    label_z_m: float
+    """Height of the domain labels above the robot's root (or base) frame."""
+
+
 def write_recording(
     eval_dir: Path,
     out_path: Path,
@@ -84,17 +128,23 @@ def write_recording(
     and renamed, so ``out_path`` is either complete or untouched.
 
     Raises ``ValueError`` if ``trajectories.parquet`` or ``robot.urdf`` is missing, a ``q/<joint>``
-    column names no joint of the URDF, or a requested domain is not in the table.
+    column names no joint of the URDF, a mesh path leaves its package, or a requested domain is not in
+    the table.
     """
     eval_dir, out_path = Path(eval_dir), Path(out_path)
-    urdf_path = eval_dir / "robot.urdf"
-    table, tree, q_joints, a_joints, domains, episode_ids = _read_episodes(eval_dir, episodes, domains)
+    for path in (eval_dir / TRAJECTORIES, eval_dir / "robot.urdf"):
+        if not path.is_file():
+            raise ValueError(f"{path}: missing; a recording needs an evaluate output folder with {path.name}")
     summary_path = eval_dir / EVALUATION_SUMMARY
     summary = read_evaluation_summary(eval_dir) if summary_path.is_file() else None
-    title = f"{summary.robot} / {summary.task}" if summary else f"{tree.name} / {eval_dir.name}"
-    lo_m, hi_m = _swept_bounds_m(tree, _visual_boxes(urdf_path), _joint_values(tree, table, q_joints))
-    spacing_m = max(MIN_SPACING_M, 1.5 * float(hi_m[1] - lo_m[1]))
+    with tempfile.TemporaryDirectory(prefix="recording-urdf-") as scratch:  # Rerun reads the meshes lazily
+        scene = _scene(eval_dir, Path(scratch), episodes, domains)
+        title = f"{summary.robot} / {summary.task}" if summary else f"{scene.tree.name} / {eval_dir.name}"
+        _write(out_path, application_id, title, scene)
+    return out_path
 
+
+def _write(out_path: Path, application_id: str, title: str, scene: Scene) -> None:
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp_path = out_path.with_name(f".{out_path.name}.{uuid.uuid4().hex}.tmp")
     rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
@@ -102,24 +152,15 @@ def write_recording(
         rec.save(tmp_path)
         rec.send_recording_name(title)
         rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # URDFs are z-up
-        for k in episode_ids:
-            for i, domain in enumerate(domains):
+        table = scene.table
+        for k in scene.episode_ids:
+            for i, domain in enumerate(scene.domains):
                 rows = table[(table["domain"] == domain) & (table["episode"] == k)]
-                if rows.empty:
-                    continue
-                prefix = ["episode_" + str(k), domain]
-                color = PALETTE_RGB[i % len(PALETTE_RGB)]
-                offset_m = [0.0, i * spacing_m, 0.0]
-                _log_robot(rec, urdf_path, prefix, f"episode_{k}/domain_{i}/", offset_m, rows, q_joints)
-                rec.log(
-                    rr.new_entity_path([*prefix, "label"]),
-                    rr.Points3D([[0.0, offset_m[1], float(hi_m[2]) + 0.15]], labels=[domain], colors=[color]),
-                    static=True,
-                )
-                _log_series(rec, prefix, domain, color, rows, q_joints, a_joints)
-        row_hi_m = hi_m + np.array([0.0, (len(domains) - 1) * spacing_m, 0.15])  # the row's far end and labels
-        blueprint = _blueprint(episode_ids, domains, tree, q_joints, a_joints, _eye(lo_m, row_hi_m))
-        rec.send_blueprint(blueprint, make_active=True, make_default=True)
+                if not rows.empty:
+                    _log_copy(rec, scene, k, i, domain, rows)
+        # The row's far end and its labels bound the camera's view.
+        row_hi_m = scene.hi_m + np.array([0.0, (len(scene.domains) - 1) * scene.spacing_m, 0.15])
+        rec.send_blueprint(_blueprint(scene, _eye(scene.lo_m, row_hi_m)), make_active=True, make_default=True)
         rec.flush()
         rec.disconnect()  # closes the file sink and writes the footer
         os.replace(tmp_path, out_path)
@@ -127,25 +168,123 @@ def write_recording(
         rec.disconnect()
         tmp_path.unlink(missing_ok=True)
         raise
-    return out_path
+
+
+def _scene(eval_dir: Path, scratch: Path, episodes: int, domains: list[str] | None) -> Scene:
+    """What to record and where each copy stands. The spacing comes from the robot's swept width along
+    y (visual primitives and meshes); a floating base adds how far the bases wander along y, so copies
+    never overlap whatever they do."""
+    urdf_path, meshes = _renderable_urdf(eval_dir / "robot.urdf", scratch)
+    table, tree, q_joints, a_joints, domains, episode_ids = _read_episodes(eval_dir, urdf_path, episodes, domains)
+    boxes = _visual_boxes(urdf_path)
+    for visual in meshes:  # sized by their vertices
+        lo, hi = visual.mesh.vertices.min(axis=0), visual.mesh.vertices.max(axis=0)
+        boxes.setdefault(visual.link, []).append(((lo + hi) / 2, np.zeros(3), (hi - lo) / 2))
+    lo_m, hi_m = _swept_bounds_m(tree, boxes, _joint_values(tree, table, q_joints))
+    spacing_m = max(MIN_SPACING_M, 1.5 * float(hi_m[1] - lo_m[1]))
+    label_z_m = float(hi_m[2]) + 0.15
+    floating = all(c in table.columns for c in BASE_POSE_COLUMNS)
+    if floating:
+        base = table[list(BASE_POSE_COLUMNS[:3])].to_numpy(float)
+        base = base[np.all(np.isfinite(base), axis=1)]
+        if len(base):
+            spacing_m += float(np.ptp(base[:, 1]))
+            lo_m, hi_m = lo_m + base.min(axis=0), hi_m + base.max(axis=0)
+    feet = trajectory_feet(table)
+    return Scene(
+        table, tree, q_joints, a_joints, feet, domains, episode_ids, urdf_path, meshes, floating, spacing_m,
+        lo_m, hi_m, label_z_m,
+    )  # fmt: skip
+
+
+def _log_copy(rec: rr.RecordingStream, scene: Scene, k: int, i: int, domain: str, rows: pd.DataFrame) -> None:
+    """Domain ``domain``'s (the ``i``-th) copy in episode ``k``: robot, label and plots."""
+    prefix = ["episode_" + str(k), domain]
+    color = PALETTE_RGB[i % len(PALETTE_RGB)]
+    offset_m = np.array([0.0, i * scene.spacing_m, 0.0])
+    _log_robot(rec, scene, prefix, f"episode_{k}/domain_{i}/", offset_m, rows, color)
+    label = rr.new_entity_path([*prefix, "label"])
+    above_m = offset_m + [0.0, 0.0, scene.label_z_m]
+    if scene.floating:  # the label follows the base, upright whatever the trunk does
+        rec.log(label, rr.Points3D.from_fields(labels=[domain], colors=[color]), static=True)
+        base_m = np.nan_to_num(rows[list(BASE_POSE_COLUMNS[:3])].to_numpy(float))
+        rec.send_columns(label, indexes=_time_columns(rows), columns=rr.Points3D.columns(positions=base_m + above_m))
+    else:
+        rec.log(label, rr.Points3D([above_m], labels=[domain], colors=[color]), static=True)
+    _log_series(rec, prefix, domain, color, rows, scene)
+
+
+def _renderable_urdf(urdf_path: Path, scratch: Path) -> tuple[Path, list[MeshVisual]]:
+    """``robot.urdf`` as Rerun's loader can draw it, written into ``scratch``, and its COLLADA visuals.
+
+    Rerun's loader resolves ``package://`` through ROS_PACKAGE_PATH only ("Could not resolve package
+    URI" otherwise, and the mesh is not drawn), so every mesh path is resolved here as the pipeline
+    resolves it (``robots.urdf.resolve_mesh_path``: ROS_PACKAGE_PATH, the URDF's package, installed
+    packages such as example-robot-data) and written absolute. COLLADA visuals are taken out and
+    returned thinned (``reports.meshes``: the loader would embed each file whole in every copy). A
+    mesh that is not found or not readable is left out with a note."""
+    root = ET.parse(urdf_path).getroot()
+    visuals, missing = [], []
+    for link in root.iter("link"):
+        for index, visual in enumerate(link.findall("visual")):
+            mesh = visual.find("geometry/mesh")
+            if mesh is None:
+                continue
+            name = mesh.get("filename", "")
+            try:
+                found = resolve_mesh_path(name, urdf_path.parent)
+            except RobotError as exc:
+                raise ValueError(f"{urdf_path}: link '{link.get('name')}': {exc}") from None
+            if found is not None and found.suffix.lower() == ".dae":
+                try:
+                    shape = _thinned_collada(found, found.stat().st_mtime_ns)
+                except MeshError as exc:
+                    missing.append(str(exc))
+                else:
+                    visuals.append(_mesh_visual(link.get("name"), index, visual, mesh, shape))
+                link.remove(visual)
+                continue
+            if found is None:
+                missing.append(name)
+                link.remove(visual)
+            else:
+                mesh.set("filename", str(found))
+    if missing:
+        print(f"note: recording: {len(missing)} mesh(es) not drawn, not found or unreadable: {', '.join(missing[:3])}")
+    out = scratch / "robot.urdf"
+    ET.ElementTree(root).write(out, encoding="unicode")
+    return out, visuals
+
+
+@functools.lru_cache(maxsize=64)
+def _thinned_collada(path: Path, mtime_ns: int) -> TriangleMesh:
+    """A COLLADA file read and thinned once per process (the Go1's trunk takes ~3 s); the modification
+    time is part of the key, so a file changed on disk is read again."""
+    return thinned(read_collada(path))
+
+
+def _mesh_visual(link: str, index: int, visual: ET.Element, mesh: ET.Element, shape: TriangleMesh) -> MeshVisual:
+    origin = visual.find("origin")
+    xyz = _floats(origin, "xyz") if origin is not None else np.zeros(3)
+    rpy = _floats(origin, "rpy") if origin is not None else np.zeros(3)
+    scale = _floats(mesh, "scale") if mesh.get("scale") else np.ones(3)
+    placed = shape.transformed(rpy_to_matrix_expanded(rpy), xyz, scale)
+    return MeshVisual(link, f"mesh_{index}", placed, placed.normals())
 
 
 def _read_episodes(
-    eval_dir: Path, episodes: int, domains: list[str] | None
+    eval_dir: Path, urdf_path: Path, episodes: int, domains: list[str] | None
 ) -> tuple[pd.DataFrame, UrdfTree, list[str], list[str], list[str], list]:
-    """The trajectory rows to record (sorted), the URDF tree, the joint and action columns' joints,
-    the domains and the episode ids; ValueError naming the file for anything missing."""
-    traj_path, urdf_path = eval_dir / TRAJECTORIES, eval_dir / "robot.urdf"
-    for path in (traj_path, urdf_path):
-        if not path.is_file():
-            raise ValueError(f"{path}: missing; a recording needs an evaluate output folder with {path.name}")
+    """The trajectory rows to record (sorted), the URDF tree (of ``urdf_path``), the joint and action
+    columns' joints, the domains and the episode ids; ValueError naming the file for anything wrong."""
+    traj_path = eval_dir / TRAJECTORIES
     table = read_trajectories(eval_dir)
     tree = UrdfTree.from_file_path(urdf_path)
     q_joints = [c.removeprefix(Q) for c in table.columns if c.startswith(Q)]
     a_joints = [c.removeprefix(A) for c in table.columns if c.startswith(A)]
     unknown = [j for j in q_joints if tree.get_joint_by_name(j) is None]
     if unknown:
-        raise ValueError(f"{traj_path}: {Q} columns {unknown} name no joint of {urdf_path}")
+        raise ValueError(f"{traj_path}: {Q} columns {unknown} name no joint of {eval_dir / 'robot.urdf'}")
     all_domains = list(dict.fromkeys(table["domain"]))
     domains = all_domains if domains is None else list(domains)
     missing = [d for d in domains if d not in all_domains]
@@ -161,15 +300,15 @@ def _read_episodes(
 
 def _log_robot(
     rec: rr.RecordingStream,
-    urdf_path: Path,
+    scene: Scene,
     prefix: list[str],
     frame_prefix: str,
-    offset_m: list[float],
+    offset_m: np.ndarray,
     rows: pd.DataFrame,
-    q_joints: list[str],
+    color: tuple[int, int, int],
 ) -> None:
     # One tree per copy: the frame prefix keeps the copies' link frames apart.
-    tree = UrdfTree.from_file_path(urdf_path, frame_prefix=frame_prefix)
+    tree = UrdfTree.from_file_path(scene.urdf_path, frame_prefix=frame_prefix)
     robot_path = rr.new_entity_path([*prefix, "robot"])
     # The loader's entity_path_prefix is escaped as a single path part, so we re-root its chunks instead.
     # Its static joint transforms are left out: static data would shadow our per-step ones.
@@ -178,12 +317,21 @@ def _log_robot(
         for c in tree.stream(include_joint_transforms=False)
         if "/collision_geometries/" not in c.entity_path
     )
-    rec.log(
-        robot_path + "/placement",
-        rr.Transform3D(translation=offset_m, parent_frame="tf#/", child_frame=frame_prefix + tree.root_link().name),
-        static=True,
-    )
-    values = _joint_values(tree, rows, q_joints)
+    visuals = robot_path + "/" + rr.escape_entity_path_part(tree.name) + "/visual_geometries/"
+    for visual in scene.meshes:  # tinted with the domain's colour, like its label and plot lines
+        rec.log(
+            visuals + rr.escape_entity_path_part(visual.link) + "/" + visual.name,
+            rr.Mesh3D(
+                vertex_positions=visual.mesh.vertices,
+                triangle_indices=visual.mesh.triangles,
+                vertex_normals=visual.normals,
+                albedo_factor=[*color, 255],
+            ),
+            rr.CoordinateFrame(frame_prefix + visual.link),
+            static=True,
+        )
+    _log_placement(rec, robot_path + "/placement", frame_prefix + tree.root_link().name, offset_m, rows, scene)
+    values = _joint_values(tree, rows, scene.q_joints)
     indexes = _time_columns(rows)
     for joint in tree.joints():
         path = robot_path + "/joint_tf/" + rr.escape_entity_path_part(joint.name)
@@ -195,17 +343,40 @@ def _log_robot(
             rec.log(path, joint.compute_transform(0.0, clamp=False), static=True)
 
 
+def _log_placement(
+    rec: rr.RecordingStream, path: str, root_frame: str, offset_m: np.ndarray, rows: pd.DataFrame, scene: Scene
+) -> None:
+    """The root link's frame in the world: the copy's offset, and for a floating base the recorded base
+    pose on top, per step. The base frame is the root link's: ``robots.urdf.floating_at`` refuses an
+    offset between a massless root and the first massive link, the pipeline's base."""
+    if not scene.floating:
+        rec.log(path, rr.Transform3D(translation=offset_m, parent_frame="tf#/", child_frame=root_frame), static=True)
+        return
+    pose = np.nan_to_num(rows[list(BASE_POSE_COLUMNS)].to_numpy(float))  # a diverged step's NaNs
+    quat_xyzw = pose[:, [4, 5, 6, 3]]  # Rerun's order; ours is wxyz
+    norm = np.linalg.norm(quat_xyzw, axis=1, keepdims=True)
+    quat_xyzw = np.where(norm > 0, quat_xyzw / np.where(norm > 0, norm, 1.0), [0.0, 0.0, 0.0, 1.0])
+    n = len(rows)
+    columns = rr.Transform3D.columns(
+        translation=pose[:, :3] + offset_m,
+        quaternion=quat_xyzw,
+        parent_frame=["tf#/"] * n,
+        child_frame=[root_frame] * n,
+    )
+    rec.send_columns(path, indexes=_time_columns(rows), columns=columns)
+
+
 def _log_series(
     rec: rr.RecordingStream,
     prefix: list[str],
     domain: str,
     color: tuple[int, int, int],
     rows: pd.DataFrame,
-    q_joints: list[str],
-    a_joints: list[str],
+    scene: Scene,
 ) -> None:
     indexes = _time_columns(rows)
-    series = [(["joints", j], Q + j) for j in q_joints] + [(["actions", j], A + j) for j in a_joints]
+    series = [(["joints", j], Q + j) for j in scene.q_joints] + [(["actions", j], A + j) for j in scene.a_joints]
+    series += [(["foot_force", f], FOOT_FORCE_PREFIX + f) for f in scene.feet]
     for parts, column in [*series, (["reward"], "reward")]:
         path = rr.new_entity_path([*prefix, *parts])
         # Named after the domain, so overlaid plots have a legend that reads "mujoco", "pybullet", ...
@@ -241,14 +412,9 @@ def _eye(lo_m: np.ndarray, hi_m: np.ndarray) -> rrb.EyeControls3D:
     return rrb.EyeControls3D(position=centre_m + 2.4 * radius_m * direction, look_target=centre_m, eye_up=(0, 0, 1))
 
 
-def _blueprint(
-    episode_ids: Sequence[int],
-    domains: list[str],
-    tree: UrdfTree,
-    q_joints: list[str],
-    a_joints: list[str],
-    eye: rrb.EyeControls3D,
-) -> rrb.Blueprint:
+def _blueprint(scene: Scene, eye: rrb.EyeControls3D) -> rrb.Blueprint:
+    domains, tree = scene.domains, scene.tree
+
     def overlay(k: int, parts: list[str], name: str, legend: bool = False) -> rrb.TimeSeriesView:
         paths = [rr.new_entity_path([f"episode_{k}", d, *parts]) for d in domains]
         # One legend per tab is enough (colours are the same everywhere, and the 3D labels carry them
@@ -261,12 +427,14 @@ def _blueprint(
         return "m" if tree.get_joint_by_name(joint).joint_type == "prismatic" else "rad"
 
     tabs = []
-    for k in episode_ids:
-        joints = rrb.Grid(*[overlay(k, ["joints", j], f"{j} [{unit(j)}]") for j in q_joints], name="joint positions")
-        actions = rrb.Grid(*[overlay(k, ["actions", j], f"{j} action [-1, 1]") for j in a_joints], name="actions")
-        plots = rrb.Vertical(
-            rrb.Tabs(joints, actions), overlay(k, ["reward"], "reward", legend=True), row_shares=[3, 1]
-        )
+    for k in scene.episode_ids:
+        joints = [overlay(k, ["joints", j], f"{j} [{unit(j)}]") for j in scene.q_joints]
+        actions = [overlay(k, ["actions", j], f"{j} action [-1, 1]") for j in scene.a_joints]
+        grids = [rrb.Grid(*joints, name="joint positions"), rrb.Grid(*actions, name="actions")]
+        if scene.feet:
+            forces = [overlay(k, ["foot_force", f], f"{f} normal force [N]") for f in scene.feet]
+            grids.insert(0, rrb.Grid(*forces, name="foot contact forces"))
+        plots = rrb.Vertical(rrb.Tabs(*grids), overlay(k, ["reward"], "reward", legend=True), row_shares=[3, 1])
         robots = rrb.Spatial3DView(name=f"episode {k}: robots", origin=f"/episode_{k}", eye_controls=eye)
         tabs.append(rrb.Horizontal(robots, plots, name=f"episode {k}"))
     return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(timeline="sim_time"), collapse_panels=False)

@@ -17,6 +17,7 @@ from pipeline.artifacts.core import (
     INT,
     NUMBER,
     STR,
+    Choice,
     ListOf,
     MappingOf,
     Nested,
@@ -63,14 +64,32 @@ EPISODE_COLUMNS = (
 reality profile ('' if none), the robustness-sweep parameter and severity ('' and NaN outside a
 sweep), the profile's parameters as JSON, the episode index (episodes pair across domains by it),
 the evaluation seed, the return, the normalised score, success, length in control steps, the
-termination reason, the fraction of steps at the torque limit and the mean squared action change."""
+termination reason, the fraction of steps at the torque limit and the mean squared action change.
+Then, for a task that declares evaluation metrics (``Task.evaluation_metrics``: locomotion's falls,
+tracking errors, foot slip, energy), one :func:`metric_column` each; their units and definitions
+are in ``summary.json``'s ``metric_definitions``. Fixed-base tasks have none."""
+METRIC_PREFIX = "metric/"
+
+
+def metric_column(name: str) -> str:
+    return f"{METRIC_PREFIX}{name}"
+
 
 TRAJECTORY_COLUMNS = ("domain", "backend", "episode", "step", "time_s", "reward")
 """Leading columns of ``trajectories.parquet``, one row per (domain, episode, control step); then one
 :func:`joint_position_column` per joint (rad or m) and one :func:`action_column` per actuated joint
-(normalised action)."""
+(normalised action); for a floating-base robot then :data:`BASE_POSE_COLUMNS`, one
+:func:`foot_force_column` and one :func:`foot_contact_column` per foot."""
 JOINT_POSITION_PREFIX = "q/"
 ACTION_PREFIX = "a/"
+BASE_POSE_COLUMNS = (*(f"base_pos_{axis}" for axis in "xyz"), *(f"base_quat_{part}" for part in "wxyz"))
+"""A floating-base robot's trajectory columns after the actions: the base frame (``robot.base_link``) at
+the state each step reached, its origin in m in the world frame and its orientation as a unit
+quaternion, scalar first, body to world (``pipeline.sim.base.BaseState``). Fixed-base robots have none."""
+FOOT_FORCE_PREFIX = "foot_force_n/"
+"""Then per foot (``robot.feet`` order) the ground's normal force on it at the step's last physics step (N)..."""
+FOOT_CONTACT_PREFIX = "foot_contact/"
+"""... and then per foot whether it was in contact (normal force > 0), bool."""
 
 
 def joint_position_column(joint: str) -> str:
@@ -79,6 +98,19 @@ def joint_position_column(joint: str) -> str:
 
 def action_column(joint: str) -> str:
     return f"{ACTION_PREFIX}{joint}"
+
+
+def foot_force_column(foot: str) -> str:
+    return f"{FOOT_FORCE_PREFIX}{foot}"
+
+
+def foot_contact_column(foot: str) -> str:
+    return f"{FOOT_CONTACT_PREFIX}{foot}"
+
+
+def trajectory_feet(trajectories: pd.DataFrame) -> list[str]:
+    """The feet whose contacts a trajectories table holds, in column order ([] for a fixed-base robot)."""
+    return [c.removeprefix(FOOT_CONTACT_PREFIX) for c in trajectories.columns if c.startswith(FOOT_CONTACT_PREFIX)]
 
 
 @record
@@ -103,6 +135,31 @@ class SourceSummary(Record):
     """Mean normalised score, bootstrap CI."""
     success: Estimate = key(ESTIMATE)
     """Success rate (0 to 1), Wilson interval."""
+    metrics: dict[str, Estimate] | None = key(MappingOf(ESTIMATE), optional=True)
+    """Per evaluation metric (:attr:`EvaluationSummary.metric_definitions`): its value over the source's
+    episodes with a CI (absent for tasks without evaluation metrics)."""
+
+
+@record
+class MetricDefinition(Record):
+    """What an evaluation metric is (the task module's definition, copied so that reports read files alone)."""
+
+    unit: str = key(STR)
+    """'' for a share."""
+    definition: str = key(STR)
+    summary: str = key(Choice(("mean", "share", "ratio")))
+    """How a domain's episodes summarise: 'mean' (bootstrap CI), 'share' (Wilson interval) or
+    'ratio' (sum of one metric over the sum of another, bootstrap CI)."""
+
+
+@record
+class MetricComparison(Record):
+    """One evaluation metric in a target, against the source over the paired episodes."""
+
+    value: Estimate = key(ESTIMATE)
+    """The target's value with its CI (as the source's: :attr:`MetricDefinition.summary`)."""
+    difference: Estimate = key(ESTIMATE)
+    """Target minus source (positive: more falls, error, slip or energy in the target), paired-bootstrap CI."""
 
 
 @record
@@ -125,6 +182,9 @@ class TargetSummary(Record):
     """Target episodes whose simulation diverged."""
     terminations: dict[str, int] = key(MappingOf(INT))
     """Episodes per termination reason, most frequent first."""
+    metrics: dict[str, MetricComparison] | None = key(MappingOf(Nested(MetricComparison)), optional=True)
+    """Per evaluation metric: the target's value and its paired difference from the source (absent
+    for tasks without evaluation metrics)."""
 
 
 @record
@@ -166,6 +226,26 @@ class RobustnessCurve(Record):
 
 
 @record
+class FirstBreak(Record):
+    """Which robustness parameter breaks the policy first: the sweep whose breaking point is the smallest
+    fraction of the way from nominal to its grid's last severity, |b - s0| / |s_last - s0| (the rescaled
+    axis the AUC is taken on); a tie goes to the sweep whose score at its break is the smaller
+    fraction of its nominal score."""
+
+    parameter: str | None = key(Nullable(STR))
+    """The sweep that breaks first (null: none breaks within its grid)."""
+    breaking_point: float | None = key(Nullable(NUMBER))
+    """Its breaking point, in the parameter's own unit."""
+    rescaled_severity: float | None = key(Nullable(NUMBER))
+    """Its breaking point on the rescaled axis (0 nominal, 1 the grid's last severity)."""
+    first_share: float | None = key(Nullable(NUMBER))
+    """Share of bootstrap resamples of the paired sweep episodes in which it breaks first or tied
+    first (null when nothing breaks)."""
+    rescaled: dict[str, float | None] = key(MappingOf(Nullable(NUMBER)))
+    """Every sweep's rescaled breaking point (null: no break within its grid), earliest first."""
+
+
+@record
 class EvaluationSummary(Record):
     """``<eval>/summary.json``: one policy in every target domain."""
 
@@ -186,6 +266,11 @@ class EvaluationSummary(Record):
     """Per target domain (mujoco-dr, pybullet, proxy-<profile>, ...), in evaluation order."""
     robustness: dict[str, RobustnessCurve] = key(MappingOf(Nested(RobustnessCurve)))
     """Per swept parameter ({} when evaluated without sweeps)."""
+    first_break: FirstBreak | None = key(Nested(FirstBreak), optional=True)
+    """Which robustness parameter breaks the policy first (absent without sweeps, and in older outputs)."""
+    metric_definitions: dict[str, MetricDefinition] | None = key(MappingOf(Nested(MetricDefinition)), optional=True)
+    """The task's evaluation metrics, name -> unit and definition (absent for tasks without any:
+    fixed-base tasks)."""
     replay_rms: dict[str, float] = key(MappingOf(NUMBER))
     """Per backend: RMS joint-position difference (rad or m) from MuJoCo when one recorded action
     sequence is replayed open loop."""

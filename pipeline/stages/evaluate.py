@@ -3,13 +3,16 @@
 ``evaluate(policy_dir, out_dir, ...)`` reads ``policy.pt`` + ``policy.json`` only (no rsl-rl), and
 runs paired episodes (a policy with memory is driven by its contract's rule in every backend, reset
 at every episode boundary) — the same initial states, goals, noise draws and episode count — in:
-the source (MuJoCo nominal), MuJoCo under the training DR distribution, PyBullet nominal, and the
+the source (MuJoCo nominal, or the calibrated nominal the policy was trained on), MuJoCo under the training DR distribution, PyBullet nominal, and the
 Pinocchio reality proxy at each profile; plus per-parameter robustness sweeps in the proxy.
 
 Outputs (written through a temporary folder): ``episodes.parquet`` (one row per episode),
 ``summary.json`` (per target: score and success with CIs, gap and ratio with CIs; robustness
-curves with AUC and breaking point; open-loop replay errors), ``trajectories.parquet`` (the first
-few paired episodes step by step in every domain: joint positions, actions, rewards),
+curves with AUC and breaking point, and which sweep breaks first; open-loop replay errors; for a
+task that declares evaluation metrics -- locomotion's falls, tracking errors, foot slip, energy per
+metre -- their per-episode columns and per-domain values with CIs and paired differences),
+``trajectories.parquet`` (the first few paired episodes step by step in every domain: joint
+positions, actions, rewards),
 ``parity.json`` (the backend parity table for this robot, checked before any gap is reported),
 ``robot.urdf`` (for rendering) and ``manifest.json``. The report reads these files alone.
 """
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import shutil
 import time
@@ -45,6 +49,7 @@ from pipeline.artifacts import (
     write_evaluation,
     write_manifest,
 )
+from pipeline.artifacts.evaluation import BASE_POSE_COLUMNS, foot_contact_column, foot_force_column, metric_column
 from pipeline.config import resolve_randomization
 from pipeline.contract_check import mismatches
 from pipeline.env import NO_LOOP_TERMS
@@ -55,9 +60,11 @@ from pipeline.rollout import run_episodes, zero_action_policy
 from pipeline.sim import JointState, make_simulator
 from pipeline.sim.parity import parity_json, run_parity
 from pipeline.tasks import Task, make_task
-from randomization import ParamError
+from pipeline.tasks.base import EvaluationMetric
+from randomization import ParamError, PhysicsParams
 from randomization.distributions import DomainRandomization, resolve
-from randomization.profiles import PROFILES, ROBUSTNESS_GRID, LoopTerms, RealityProfile
+from randomization.nominal import on_nominal
+from randomization.profiles import LEGGED_ONLY_SWEEPS, PROFILES, ROBUSTNESS_GRID, LoopTerms, RealityProfile
 from robots.registry import load_policy_robot
 from robots.tomlfile import read_toml
 
@@ -74,7 +81,8 @@ class Domain:
     name: str
     backend: str
     randomization: DomainRandomization
-    """Drawn per episode (the training DR for mujoco-dr; nothing elsewhere)."""
+    """Drawn per episode (the training DR for mujoco-dr; nothing elsewhere); for a policy trained on a
+    calibrated nominal, source and mujoco-dr draw on it (``randomization.nominal.OnNominal``)."""
     profile: RealityProfile | None = None
     """The proxy's world: its physics and proxy terms go to the backend, its loop terms to the environment."""
     parameter: str = ""
@@ -202,14 +210,37 @@ def load_profiles(path: Path | None) -> dict[str, RealityProfile]:
     return profiles
 
 
+def training_nominal(policy_dir: Path) -> PhysicsParams | None:
+    """The calibrated nominal the policy was trained on (config.json's ``nominal``), or None."""
+    config = read_train_config(policy_dir, required=False)
+    section = config.sections.get("nominal") if config is not None else None
+    if section is None:
+        return None
+    where = f"{Path(policy_dir) / TRAIN_CONFIG}: nominal"
+    if not isinstance(section, dict) or not isinstance(section.get("params"), dict):
+        raise StageError(f"{where}: expected {{path, params}}, got {section!r}")
+    try:
+        return PhysicsParams.from_dict(section["params"])
+    except ParamError as exc:
+        raise ParamError(f"{where}: {exc}") from None
+
+
 def make_domains(targets, policy_dir: Path, profiles: dict[str, RealityProfile]) -> list[Domain]:
-    domains = [Domain(SOURCE_DOMAIN, "mujoco", NO_RANDOMIZATION)]
+    """The source first, then the targets. A policy trained on a calibrated nominal has its source and
+    mujoco-dr domains on that nominal (the world it was trained for: the gap is then how far the
+    calibrated simulator's prediction is from the target); pybullet and the proxy profiles stay the
+    fixed worlds they are, and the zero-action normaliser stays at the URDF nominal, so scores
+    compare across policies."""
+    nominal = training_nominal(policy_dir)
+    domains = [Domain(SOURCE_DOMAIN, "mujoco", on_nominal(NO_RANDOMIZATION, nominal))]
     for target in targets:
         if target == SOURCE_DOMAIN:
             continue
         if target == "mujoco-dr":
-            domains.append(Domain(target, "mujoco", training_randomization(policy_dir)))
+            domains.append(Domain(target, "mujoco", on_nominal(training_randomization(policy_dir), nominal)))
         elif target == "pybullet":
+            # At the URDF nominal even for a calibrated policy: PyBullet cannot express the armature
+            # calibrate fits ("the pybullet backend cannot express joint_armature_delta").
             domains.append(Domain(target, "pybullet", NO_RANDOMIZATION))
         elif target.startswith("proxy-") and target[len("proxy-") :] in profiles:
             domains.append(Domain(target, "proxy", NO_RANDOMIZATION, profiles[target[len("proxy-") :]]))
@@ -227,6 +258,9 @@ def sweep_exclusions(robot: robots.Robot, contract: PolicyContract) -> dict[str,
         out["pd_gain_error"] = f"'{robot.name}' is torque-driven: PD gains do not act on it"
     if not np.any(contract.noise_std() > 0):
         out["noise_scale"] = f"task '{contract.task}' declares no sensor noise to scale"
+    if not (robot.floating_base and robot.feet):
+        for parameter in LEGGED_ONLY_SWEEPS:
+            out[parameter] = f"'{robot.name}' has no feet on the ground: {parameter} does not act on it"
     return out
 
 
@@ -319,7 +353,9 @@ def _run_domain(policy_dir: str, domain: Domain, n: int, seed: int, record: bool
     policy, robot, task = _loaded(policy_dir)
     sim = domain.simulator(robot, n)
     try:
-        return run_episodes(task, sim, domain.randomization, seed, policy, domain.loop, record=record)
+        return run_episodes(
+            task, sim, domain.randomization, seed, policy, domain.loop, record=record, slow_metrics=True
+        )
     finally:
         sim.close()
 
@@ -347,8 +383,21 @@ def _episode_rows(domain: Domain, results: dict, scores: np.ndarray, seed: int) 
     )
 
 
-def _trajectory_rows(domain: Domain, results: dict, contract: PolicyContract, episodes: int) -> pd.DataFrame:
-    """Long table: one row per (episode, control step) with ``q/<joint>``, ``a/<actuated>``, reward."""
+def _with_metrics(rows: pd.DataFrame, task: Task, results: dict) -> pd.DataFrame:
+    """The episode rows plus one ``metric/<name>`` column per evaluation metric of the task (none for a
+    task without any: fixed-base tasks' tables are what they were)."""
+    values = task.episode_metrics(results)
+    for spec in task.evaluation_metrics:
+        rows[metric_column(spec.name)] = values[spec.name]
+    return rows
+
+
+def _trajectory_rows(
+    domain: Domain, results: dict, contract: PolicyContract, episodes: int, feet: tuple[str, ...] = ()
+) -> pd.DataFrame:
+    """Long table: one row per (episode, control step) with ``q/<joint>``, ``a/<actuated>``, reward,
+    and where ``results`` has them (a floating base) the base pose and each of ``feet``'s contacts
+    (``pipeline.artifacts.evaluation.TRAJECTORY_COLUMNS``)."""
     frames = []
     for episode in range(min(episodes, len(results["length"]))):
         length = int(results["length"][episode])
@@ -364,8 +413,21 @@ def _trajectory_rows(domain: Domain, results: dict, contract: PolicyContract, ep
             frame[joint_position_column(joint)] = results["joint_pos"][:length, episode, j]
         for a, joint in enumerate(contract.actuated):
             frame[action_column(joint)] = results["actions"][:length, episode, a]
+        frame |= _floating_base_columns(results, episode, length, feet)
         frames.append(pd.DataFrame(frame))
     return pd.concat(frames, ignore_index=True)
+
+
+def _floating_base_columns(results: dict, episode: int, length: int, feet: tuple[str, ...]) -> dict:
+    """One episode's base pose and foot contact columns ({} without a floating base in ``results``)."""
+    if "base_pos_w" not in results:
+        return {}
+    pose = np.concatenate([results["base_pos_w"], results["base_quat_wxyz"]], axis=2)[:length, episode]
+    out = {column: pose[:, c] for c, column in enumerate(BASE_POSE_COLUMNS)}
+    if "foot_force_n" in results:
+        out |= {foot_force_column(f): results["foot_force_n"][:length, episode, i] for i, f in enumerate(feet)}
+        out |= {foot_contact_column(f): results["foot_contact"][:length, episode, i] for i, f in enumerate(feet)}
+    return out
 
 
 def _zero_action_returns(plan: Plan) -> dict[int, np.ndarray]:
@@ -398,9 +460,11 @@ def run(plan: Plan, workers: int | None = None, progress: bool = True) -> Result
         if domain.name == SOURCE_DOMAIN:
             recorded = (results["start"].take([0]), results["actions"][: results["length"][0], 0])
         if k < len(plan.domains):
-            trajectories[k] = _trajectory_rows(domain, results, plan.contract, TRAJECTORY_EPISODES)
+            trajectories[k] = _trajectory_rows(
+                domain, results, plan.contract, TRAJECTORY_EPISODES, plan.robot.foot_names
+            )
         scores = metrics.normalised_score(results["return"], zero[n], max_return)
-        frames[k] = _episode_rows(domain, results, scores, plan.seed)
+        frames[k] = _with_metrics(_episode_rows(domain, results, scores, plan.seed), plan.task, results)
         bar.set_postfix(done=domain.name if not domain.parameter else domain.profile.name)
         bar.update(n)
     bar.close()
@@ -441,16 +505,116 @@ def _target_summary(source: pd.DataFrame, target: pd.DataFrame, rng) -> dict:
     }
 
 
+def _values(rows: pd.DataFrame, name: str) -> np.ndarray:
+    return rows[metric_column(name)].to_numpy(dtype=float)
+
+
+def _ci(samples: np.ndarray) -> tuple[float, float]:
+    """The percentile interval of bootstrap samples, NaN resamples (a ratio over no distance) left out."""
+    finite = samples[np.isfinite(samples)]
+    if not finite.size:
+        return math.nan, math.nan
+    alpha = (1.0 - metrics.CONFIDENCE) / 2.0
+    return float(np.quantile(finite, alpha)), float(np.quantile(finite, 1.0 - alpha))
+
+
+def _ratio_of_sums(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """sum(num) / sum(den) along the last axis (NaN where den sums to 0)."""
+    total = den.sum(axis=-1)
+    return np.where(total > 0, num.sum(axis=-1) / np.where(total > 0, total, 1.0), np.nan)
+
+
+def _metric_value(spec: EvaluationMetric, rows: pd.DataFrame, rng) -> metrics.Estimate:
+    """One domain's value of an evaluation metric with its CI, as its ``summary`` says."""
+    if spec.summary == "share":
+        flags = _values(rows, spec.name) > 0.5
+        return metrics.wilson_interval(int(flags.sum()), flags.size)
+    if spec.summary == "ratio":
+        num, den = (_values(rows, k) for k in spec.ratio_of)
+        idx = metrics.resample_indices(rng, num.size)
+        return metrics.Estimate(float(_ratio_of_sums(num, den)), *_ci(_ratio_of_sums(num[idx], den[idx])))
+    return metrics.bootstrap_mean(_values(rows, spec.name), rng)
+
+
+def _metric_comparison(spec: EvaluationMetric, source: pd.DataFrame, target: pd.DataFrame, rng) -> dict:
+    """A target's value of an evaluation metric and its paired difference from the source (target
+    minus source; episodes resampled in pairs)."""
+    value = _metric_value(spec, target, rng)
+    if spec.summary == "ratio":
+        numerator, denominator = spec.ratio_of
+        ns, ds = _values(source, numerator), _values(source, denominator)
+        nt, dt = _values(target, numerator), _values(target, denominator)
+        idx = metrics.resample_indices(rng, nt.size)
+        boot = _ratio_of_sums(nt[idx], dt[idx]) - _ratio_of_sums(ns[idx], ds[idx])
+        observed = float(_ratio_of_sums(nt, dt) - _ratio_of_sums(ns, ds))
+        difference = metrics.Estimate(observed, *_ci(boot))
+    else:
+        s, t = _values(source, spec.name), _values(target, spec.name)
+        difference = metrics.paired_bootstrap(s, t, lambda a, b: np.mean(b) - np.mean(a), rng)
+    return {"value": value.as_dict(), "difference": difference.as_dict()}
+
+
 def _robustness(table: pd.DataFrame, rng: np.random.Generator) -> dict:
     """Per swept parameter: each point's mean score with a CI, the AUC, the breaking point with a CI."""
     curves = {}
     for parameter, severities in ROBUSTNESS_GRID.items():
-        rows = table[table["domain"] == f"sweep-{parameter}"]
-        if rows.empty:
+        scores = _sweep_scores(table, parameter, severities)
+        if scores is None:
             continue
-        scores = [rows[rows["severity"] == s].sort_values("episode")["normalised_score"].to_numpy() for s in severities]
         curves[parameter] = {"severities": list(severities), **metrics.robustness_curve(severities, scores, rng)}
     return curves
+
+
+def _sweep_scores(table: pd.DataFrame, parameter: str, severities) -> list[np.ndarray] | None:
+    """Per severity of a sweep: its episodes' normalised scores in episode order (None: not swept)."""
+    rows = table[table["domain"] == f"sweep-{parameter}"]
+    if rows.empty:
+        return None
+    return [rows[rows["severity"] == s].sort_values("episode")["normalised_score"].to_numpy() for s in severities]
+
+
+FIRST_BREAK_STREAM = 1
+"""Seeds the first-break bootstrap apart from the summary's generator: the other numbers stay as they were."""
+
+
+def first_break(table: pd.DataFrame, curves: dict, seed: int) -> dict:
+    """Which sweep breaks first (``pipeline.artifacts.evaluation.FirstBreak``): the smallest breaking
+    point on each grid's own rescaled axis (``metrics._rescaled``: 0 nominal, 1 the last severity), a
+    tie to the lower score at the break over nominal; and in how many bootstrap resamples of the
+    sweep episodes it is first. Every sweep point runs the same paired episodes (same seed and
+    count), so one resample of episode indices serves every sweep."""
+    rng = np.random.default_rng([seed, FIRST_BREAK_STREAM])
+    observed, boot, idx = {}, {}, None
+    for parameter, curve in curves.items():
+        scores = np.stack(_sweep_scores(table, parameter, curve["severities"]), axis=1)  # (episodes, points)
+        axis = np.append(metrics._rescaled(np.asarray(curve["severities"], float)), np.inf)  # inf: no break
+        idx = metrics.resample_indices(rng, scores.shape[0]) if idx is None else idx
+        means = scores.mean(axis=0)
+        k = int(metrics._breaking_index(means))
+        drop = means[k] / means[0] if k < len(means) and means[0] != 0 else np.inf
+        observed[parameter] = (float(axis[k]), float(drop))
+        boot[parameter] = axis[metrics._breaking_index(scores[idx].mean(axis=1))]
+    order = sorted(observed, key=lambda p: observed[p])
+    rescaled = {p: (observed[p][0] if np.isfinite(observed[p][0]) else None) for p in order}
+    if not order or rescaled[order[0]] is None:
+        return {
+            "parameter": None,
+            "breaking_point": None,
+            "rescaled_severity": None,
+            "first_share": None,
+            "rescaled": rescaled,
+        }
+    winner = order[0]
+    others = [boot[p] for p in order[1:]]
+    earliest = np.min(others, axis=0) if others else np.full_like(boot[winner], np.inf)
+    first = np.isfinite(boot[winner]) & (boot[winner] <= earliest)
+    return {
+        "parameter": winner,
+        "breaking_point": curves[winner]["breaking_point"],
+        "rescaled_severity": rescaled[winner],
+        "first_share": float(first.mean()),
+        "rescaled": rescaled,
+    }
 
 
 def summarise(plan: Plan, results: Results) -> EvaluationSummary:
@@ -460,6 +624,7 @@ def summarise(plan: Plan, results: Results) -> EvaluationSummary:
     config = read_train_config(plan.policy_dir, required=False)
     rng = np.random.default_rng(plan.seed)
     source = table[table["domain"] == SOURCE_DOMAIN]
+    specs = plan.task.evaluation_metrics
     summary = {
         "experiment": experiment_name(config.experiment_name if config else None, plan.contract.task),
         "policy": str(plan.policy_dir),
@@ -478,6 +643,16 @@ def summarise(plan: Plan, results: Results) -> EvaluationSummary:
     }
     if plan.omitted:
         summary["robustness_omitted"] = dict(plan.omitted)
+    if summary["robustness"]:
+        summary["first_break"] = first_break(table, summary["robustness"], plan.seed)
+    if specs:  # drawn after every other number of ``rng``: those stay what they were without metrics
+        summary["source"]["metrics"] = {m.name: _metric_value(m, source, rng).as_dict() for m in specs}
+        for d in plan.domains[1:]:
+            target = table[table["domain"] == d.name]
+            summary["targets"][d.name]["metrics"] = {m.name: _metric_comparison(m, source, target, rng) for m in specs}
+        summary["metric_definitions"] = {
+            m.name: {"unit": m.unit, "definition": m.definition, "summary": m.summary} for m in specs
+        }
     if results.recorded is not None:
         start, actions = results.recorded
         for backend, profile in (("pybullet", None), ("proxy", PROFILES["nominal"])):

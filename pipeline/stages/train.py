@@ -9,7 +9,7 @@ renamed at the end, so an interrupted run leaves nothing half written:
     checkpoint.pt      rsl-rl checkpoint (for --resume; read with torch.load(weights_only=True))
     train_log.parquet  one row per iteration
     tensorboard/       TensorBoard event files
-    config.json        the resolved config
+    config.json        the resolved config (a calibrated nominal's file and parameters under ``nominal``)
     manifest.json      git commit, package versions, seeds, command line
     summary.json       final deterministic evaluation in the training domain, timings
 
@@ -57,6 +57,7 @@ from pipeline.rollout import run_episodes, zero_action_policy
 from pipeline.sim import make_simulator
 from pipeline.tasks import Task, make_task
 from pipeline.train.rsl_rl_adapter import CHECKPOINT_ERRORS, RslRlVecEnv, load_checkpoint, runner_config
+from randomization.nominal import on_nominal
 from robots.registry import save_policy_robot
 
 EVAL_SEED_OFFSET = 10_000
@@ -87,12 +88,18 @@ def _quiet_onnx_exporter():
         log.setLevel(level)
 
 
+def training_distribution(config: Config):
+    """What every training episode draws: the config's DR, on its calibrated nominal when it has one
+    (``randomization.nominal``; without one, ``config.randomization`` itself)."""
+    return on_nominal(config.randomization, config.nominal.params if config.nominal else None)
+
+
 def evaluate_in_training_domain(config: Config, policy, episodes: int) -> dict:
     """Deterministic policy, ``episodes`` paired episodes (the same starts for the policy and for
     the zero-action baseline that defines score 0), training DR, a fixed evaluation seed."""
     robot = robots.load(config.experiment.robot, config.experiment.robot_dir or None)
     task = make_task(config.experiment.task, robot)
-    dr = config.randomization
+    dr = training_distribution(config)
     seed = config.experiment.seed + EVAL_SEED_OFFSET
     results = run_episodes(task, make_simulator("mujoco", robot, episodes), dr, seed, policy)
     zero = run_episodes(
@@ -237,7 +244,7 @@ def _set_up(config: Config, out_dir: Path, iterations: int, device: str, resume:
     task = make_task(config.experiment.task, robot)
     contract = dataclasses.replace(task.contract(), memory=policy_memory(config.policy))
     sim = make_simulator("mujoco", robot, config.env.num_envs, threads=config.env.threads)
-    venv = RslRlVecEnv(TaskEnv(task, sim, config.randomization, seed), device, contract.memory)
+    venv = RslRlVecEnv(TaskEnv(task, sim, training_distribution(config), seed), device, contract.memory)
     with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model architecture
         runner = OnPolicyRunner(venv, runner_config(config), log_dir=None, device=device)
     session = _Session(config, task, contract, venv, runner, iterations)

@@ -50,6 +50,25 @@ class LeggedSignals:
     """(N, A) N m: the actuator torque of this step's command at its start (saturated)."""
 
 
+SUMMARIES = ("mean", "share", "ratio")
+
+
+@dataclass(frozen=True)
+class EvaluationMetric:
+    """A per-episode number the evaluate stage reports beyond score and success (``Task.evaluation_metrics``):
+    a column ``metric/<name>`` of episodes.parquet and, per domain, a summary with a CI."""
+
+    name: str
+    unit: str
+    """'' for a share or a count."""
+    definition: str
+    summary: str = "mean"
+    """How a domain's episodes summarise: 'mean' (bootstrap CI), 'share' (of boolean episodes, Wilson
+    interval) or 'ratio' (the sum of ``ratio_of[0]`` over the sum of ``ratio_of[1]``, bootstrap CI)."""
+    ratio_of: tuple[str, str] | None = None
+    """For 'ratio': the (numerator, denominator) metrics summed over the domain's episodes."""
+
+
 class Task(ABC):
     name: str = ""
     robot_name: str = ""
@@ -134,6 +153,23 @@ class Task(ABC):
         """success_mode 'mean': (N,) success of episodes that ran their length, from the episode
         means of ``step_metrics``."""
         raise NotImplementedError(f"task '{self.name}' has success_mode 'mean' but no episode_success")
+
+    slow_metric_names: tuple[str, ...] = ()
+    """Per-step quantities too slow for every training step (``slow_step_metrics``): the environment
+    computes them, and reports their episode means like ``metric_names``, only when built with
+    ``slow_metrics=True`` (the evaluate stage)."""
+
+    def slow_step_metrics(self, ctx: StepContext, action: np.ndarray) -> dict[str, np.ndarray]:
+        """Per step, (N,) each, keyed by ``slow_metric_names``."""
+        return {}
+
+    evaluation_metrics: tuple[EvaluationMetric, ...] = ()
+    """What the evaluate stage reports per episode and per domain beyond score and success."""
+
+    def episode_metrics(self, episodes: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """(N,) per episode for each of ``evaluation_metrics``, from ``rollout.run_episodes``'s output
+        (run with ``slow_metrics=True``)."""
+        return {}
 
     # --- derived
 

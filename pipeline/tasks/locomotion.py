@@ -16,6 +16,13 @@ the normalised score means what it means for the other tasks.
 Termination: a fall, by kinematics, since the shipped Go1's trunk and thighs carry no collision
 geometry in any engine (only the feet touch the ground): the base below ``FALL_HEIGHT_FRACTION`` of
 its stand height (the trunk or a thigh would be on the ground) or tilted past ``FALL_TILT_RAD``.
+
+Evaluation metrics (``EVALUATION_METRICS``: names, units, definitions; the evaluate stage writes
+them per episode and summarises them per domain): falls, the tracking errors, foot slip, distance,
+mechanical energy and energy per metre. Foot slip needs each foot's contact-point velocity, by
+Pinocchio forward kinematics per environment (``FootSlip``, ~30 us a robot and step): too slow for
+every training step, so it is a slow metric (``Task.slow_metric_names``) that the environment
+computes only when asked.
 """
 
 from __future__ import annotations
@@ -23,11 +30,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pinocchio as pin
 
 from pipeline.sim import JointState
 from pipeline.sim.base import BaseState
+from pipeline.sim.reference import PinocchioModel
 from pipeline.sim.standing import stand_height_m
-from pipeline.tasks.base import StepContext, Task, term
+from pipeline.tasks.base import EvaluationMetric, StepContext, Task, term
 from robots import RobotError
 
 COMMAND_RANGES = ((-0.5, 1.0), (-0.3, 0.3), (-1.0, 1.0))
@@ -55,6 +64,47 @@ SUCCESS_LIN_VEL_ERROR_M_PER_S = 0.2
 SUCCESS_YAW_RATE_ERROR_RAD_PER_S = 0.3
 ACTION_SCALE_RAD = 0.25
 """PD targets = stand pose + 0.25 rad x action (legged_gym's action_scale)."""
+MIN_DISTANCE_M = 0.1
+"""An episode that travelled less has no energy per metre of its own (NaN); the domain's ratio of
+sums still counts its energy."""
+
+EVALUATION_METRICS = (
+    EvaluationMetric(
+        "fell",
+        "",
+        "the episode ended by a fall (termination 'failure': base below 0.5 x its stand height or tilted "
+        "past 1 rad); per domain the share of episodes, Wilson interval",
+        "share",
+    ),
+    EvaluationMetric(
+        "lin_vel_error_m_per_s",
+        "m/s",
+        "episode mean over control steps of |command_xy - v_xy|, the base velocity in its heading axes",
+    ),
+    EvaluationMetric("yaw_rate_error_rad_per_s", "rad/s", "episode mean over control steps of |command_yaw - gyro_z|"),
+    EvaluationMetric(
+        "foot_slip_m",
+        "m",
+        "per episode (not per metre): the sum over control steps and over the feet in contact of the "
+        "horizontal speed of the foot sphere's material point at its bottom x the control period, from "
+        "the canonical state by forward kinematics (a foot rolling on its sphere does not slip)",
+    ),
+    EvaluationMetric("distance_m", "m", "the base origin's horizontal path length: sum of |v_xy (world)| x dt"),
+    EvaluationMetric(
+        "energy_j",
+        "J",
+        "mechanical energy: the sum over control steps of sum_j |tau_j qdot_j| x dt (tau: the step's "
+        "commanded torque, saturated; every joint's negative work counts as spent: no regeneration)",
+    ),
+    EvaluationMetric(
+        "energy_per_m_j_per_m",
+        "J/m",
+        "energy_j / distance_m (per episode; NaN below 0.1 m travelled); per domain the sum of energy "
+        "over the sum of distance of its episodes",
+        "ratio",
+        ("energy_j", "distance_m"),
+    ),
+)
 
 
 def rotate_inverse(quat_wxyz: np.ndarray, vec: np.ndarray) -> np.ndarray:
@@ -71,6 +121,38 @@ def projected_gravity(base: BaseState) -> np.ndarray:
     return rotate_inverse(base.quat_wxyz, down)
 
 
+class FootSlip:
+    """Each foot's slip speed: the horizontal velocity of the material point at the bottom of its
+    sphere, engine-neutral from the canonical state (Pinocchio on the robot's URDF, one environment
+    at a time). That point is at rest whenever the foot sticks, rolling on its sphere or not: the
+    sphere's lowest point itself moves by r x the roll angle while nothing slides."""
+
+    def __init__(self, robot):
+        self.layout = PinocchioModel(robot)
+        self.data = self.layout.model.createData()
+        self.radius_m = self.layout.foot_radius_m
+
+    def speed_m_per_s(self, state: JointState) -> np.ndarray:
+        """(N, F) m/s, feet in ``robot.feet`` order."""
+        lay, data, model = self.layout, self.data, self.layout.model
+        base = state.base
+        quat = np.array(base.quat_wxyz, dtype=float)
+        quat[np.linalg.norm(quat, axis=1) < 0.5] = [1.0, 0.0, 0.0, 0.0]  # a diverged episode's zeroed base
+        base_q, base_v = lay.base_to_pin(BaseState(base.pos_w, quat, base.lin_vel_w, base.ang_vel_b))
+        feet = len(lay.foot_frames)
+        twists = np.empty((state.num_envs, feet, 6))  # linear, angular; world axes, at the sphere centre
+        for i in range(state.num_envs):
+            q = lay.to_pin_q(state.joint_pos[i], base_q[i])
+            pin.forwardKinematics(model, data, q, lay.to_pin_v(state.joint_vel[i], base_v[i]))
+            for k, frame in enumerate(lay.foot_frames):
+                twists[i, k] = pin.getFrameVelocity(model, data, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED).vector
+        # The bottom point sits at -r z from the centre: v + w x (-r z) = v + r (-w_y, w_x, 0).
+        r = self.radius_m
+        slip_x = twists[..., 0] - r * twists[..., 4]
+        slip_y = twists[..., 1] + r * twists[..., 3]
+        return np.nan_to_num(np.hypot(slip_x, slip_y), nan=0.0, posinf=0.0)
+
+
 class QuadrupedVelocity(Task):
     """Track a resampled (forward, lateral, yaw-rate) command for 20 s without falling. Success: no
     fall, mean horizontal-velocity error <= 0.2 m/s and mean yaw-rate error <= 0.3 rad/s."""
@@ -80,7 +162,15 @@ class QuadrupedVelocity(Task):
     episode_length_s = 20.0
     success_mode = "mean"
     encoder_term = "joint_pos_rel"
-    metric_names = ("lin_vel_error_m_per_s", "yaw_rate_error_rad_per_s", "mech_power_w", "forward_speed_m_per_s")
+    metric_names = (
+        "lin_vel_error_m_per_s",
+        "yaw_rate_error_rad_per_s",
+        "mech_power_w",
+        "forward_speed_m_per_s",
+        "ground_speed_m_per_s",
+    )
+    slow_metric_names = ("foot_slip_speed_m_per_s",)
+    evaluation_metrics = EVALUATION_METRICS
 
     @classmethod
     def check_robot(cls, robot) -> None:
@@ -98,6 +188,8 @@ class QuadrupedVelocity(Task):
         self.segment_steps = round(COMMAND_PERIOD_S / robot.control_dt_s)
         self.goal_size = 3 * self.segments
         self._q0 = np.array(robot.default_pose)
+        self._slip: FootSlip | None = None
+        """Built on the first slow-metric step only (training never asks)."""
 
     # --- definition
 
@@ -195,6 +287,34 @@ class QuadrupedVelocity(Task):
             "yaw_rate_error_rad_per_s": np.abs(cmd[:, 2] - ctx.state.base.ang_vel_b[:, 2]),
             "mech_power_w": power,
             "forward_speed_m_per_s": np.linalg.norm(vel_b[:, :2], axis=1),
+            "ground_speed_m_per_s": np.linalg.norm(ctx.state.base.lin_vel_w[:, :2], axis=1),
+        }
+
+    def slow_step_metrics(self, ctx: StepContext, action: np.ndarray) -> dict[str, np.ndarray]:
+        """The summed slip speed (m/s) of the feet in contact at the step's last physics step."""
+        if self._slip is None:
+            self._slip = FootSlip(self.robot)
+        speed = self._slip.speed_m_per_s(ctx.state)
+        return {"foot_slip_speed_m_per_s": np.sum(speed * ctx.legged.contacts.in_contact, axis=1)}
+
+    def episode_metrics(self, episodes: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """``EVALUATION_METRICS`` per episode, from ``run_episodes(..., slow_metrics=True)``."""
+        duration_s = np.asarray(episodes["length"]) * self.robot.control_dt_s
+
+        def total(name: str) -> np.ndarray:
+            return episodes[f"metric/{name}"] * duration_s
+
+        distance, energy = total("ground_speed_m_per_s"), total("mech_power_w")
+        with np.errstate(divide="ignore", invalid="ignore"):
+            per_m = np.where(distance >= MIN_DISTANCE_M, energy / distance, np.nan)
+        return {
+            "fell": np.asarray(episodes["termination"]) == "failure",
+            "lin_vel_error_m_per_s": episodes["metric/lin_vel_error_m_per_s"],
+            "yaw_rate_error_rad_per_s": episodes["metric/yaw_rate_error_rad_per_s"],
+            "foot_slip_m": total("foot_slip_speed_m_per_s"),
+            "distance_m": distance,
+            "energy_j": energy,
+            "energy_per_m_j_per_m": per_m,
         }
 
     def episode_success(self, means: dict[str, np.ndarray]) -> np.ndarray:
