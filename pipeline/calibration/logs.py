@@ -36,6 +36,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.artifacts import ArtifactError
+from pipeline.artifacts.core import read_json
 
 FORMAT = "joint-log"
 VERSION = 1
@@ -148,10 +149,7 @@ def read_logs(folder: Path, robot) -> LogSet:
 def _read_sidecar(path: Path, robot) -> dict:
     if not path.is_file():
         raise LogError(f"{path}: missing (the sidecar naming the robot, joints, command meaning and dt)")
-    try:
-        meta = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise LogError(f"{path}: not JSON ({exc})") from None
+    meta = read_json(path)  # the files layer's reader: not JSON, not UTF-8, unreadable -> one line
     if not isinstance(meta, dict):
         raise LogError(f"{path}: expected a JSON object")
     for key in ("format", "version", "robot", "joint_names", "actuated", "command", "dt_s"):
