@@ -184,5 +184,6 @@ bench-memory: $(STAMP) ## benchmark: training and evaluation time of history and
 bench-contact: $(STAMP) ## benchmark: Go1 contact stepping per engine vs raw mujoco.batch, 100 paired 10 s episodes per target
 	$(PY) -m pipeline.bench_contact
 
-bench-train: $(STAMP) ## benchmark: raw mujoco.batch vs env stepping, time to success per task
-	$(PY) -m pipeline.bench train --json $(RUNS)/bench/train.json
+bench-train: $(STAMP) ## benchmark: raw mujoco.batch vs env stepping, time to success per task and seed (1-10; Go1 seed 1)
+	$(PY) -m pipeline.bench train --experiments cartpole acrobot panda --json $(RUNS)/bench/train.json
+	$(PY) -m pipeline.bench train --experiments go1 --seeds 1 --json $(RUNS)/bench/train-go1.json

@@ -3,8 +3,10 @@
 
 Per task, in one run: the raw ``mujoco.batch`` stepping rate of the same model and batch size;
 environment stepping without learning (physics + observations + rewards + randomisation) as a
-ratio of it; and training from scratch with the default config, reporting the training wall time
-to the success threshold (evaluation time excluded) and end-to-end steps/s.
+ratio of it; and training from scratch with the default config once per seed (``--seeds``, 1-10 by
+default: a recipe must work for nine seeds in ten, issue 15), each stopping at the success threshold,
+reporting per seed the training wall time to it (evaluation time excluded), the final success and
+end-to-end steps/s, and per task how many seeds reached the issue's target within its time.
 
 ``memory``: per policy memory (none, history-K, gru, lstm), the training time per PPO iteration and
 the evaluation wall time of the same episodes (same seed, same starts, every environment driven
@@ -15,6 +17,7 @@ the nominal proxy, as a ratio of the memoryless policy's (issue 18: within 2x).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shutil
 import sys
@@ -70,57 +73,90 @@ def env_rate(config, seconds: float = 3.0) -> float:
     return steps * env.n / (time.perf_counter() - start)
 
 
-def bench_train(names: list[str], out: Path | None) -> int:
+def _train_seed(config, seed: int) -> dict:
+    """Train ``config`` from scratch at ``seed`` until its quick evaluation reaches the success
+    threshold (``stop_at_threshold``) or its iterations run out; the train summary."""
     from pipeline.stages.train import train
 
+    config = dataclasses.replace(
+        config,
+        experiment=dataclasses.replace(config.experiment, seed=seed),
+        train=dataclasses.replace(config.train, stop_at_threshold=bool(config.train.eval_interval)),
+    )
+    tmp = Path(tempfile.mkdtemp()) / config.experiment.name
+    try:
+        return train(config, tmp, progress=True)
+    finally:
+        shutil.rmtree(tmp.parent, ignore_errors=True)
+
+
+def bench_train(names: list[str], seeds: list[int], out: Path | None) -> int:
+    """Per experiment: the raw batch and environment stepping rates once, then one training per
+    seed; the rows (one per seed) and, per experiment, how many seeds reached the issue's target."""
     rows = []
     for name in names:
         config = load_config(CONFIGS / f"{name}.toml")
         robot = robots.load(config.experiment.robot)
         raw = raw_batch_rate(robot, config.env.num_envs)
         stepping = env_rate(config)
-        tmp = Path(tempfile.mkdtemp()) / name
-        try:
-            summary = train(config, tmp, progress=True)
-        finally:
-            shutil.rmtree(tmp.parent, ignore_errors=True)
         threshold, budget = TARGETS.get(name, (config.train.success_threshold, float("nan")))
-        rows.append(
-            {
-                "experiment": name,
-                "num_envs": config.env.num_envs,
-                "raw_batch_steps_per_s": raw,
-                "env_steps_per_s": stepping,
-                "env_over_raw": stepping / raw,
-                "train_steps_per_s": summary["steps_per_s"] * robot.decimation,
-                # Of training's wall time, the share spent stepping the environment (at the rate
-                # measured without learning); the rest is PPO's updates and inference.
-                "simulation_share": summary["steps_per_s"] * robot.decimation / stepping,
-                "train_wall_time_s": summary["train_wall_time_s"],
-                "time_to_threshold_s": summary["time_to_threshold_s"],
-                "final_success_rate": summary["success_rate"],
-                "target_success": threshold,
-                "target_time_s": budget,
-            }
-        )
-    print(
-        f"{'experiment':<10} {'raw batch':>12} {'env step':>12} {'ratio':>6} {'train':>12} {'to target':>10} {'final':>6} {'sim':>5}  target"
-    )
-    for r in rows:
-        reach = "never" if r["time_to_threshold_s"] is None else f"{r['time_to_threshold_s']:.0f} s"
-        print(
-            f"{r['experiment']:<10} {r['raw_batch_steps_per_s']:>10.0f}/s {r['env_steps_per_s']:>10.0f}/s {r['env_over_raw']:>6.0%}"
-            f" {r['train_steps_per_s']:>10.0f}/s {reach:>10} {r['final_success_rate']:>6.0%} {r['simulation_share']:>5.0%}"
-            f"  {r['target_success']:.0%} in {r['target_time_s']:.0f} s"
-        )
-    print(
-        "(steps are physics steps; 'to target' is training wall time until a quick evaluation reached the target;"
-        " 'sim' is the share of training wall time spent stepping the environment, the rest is learning)"
-    )
+        for seed in seeds:
+            summary = _train_seed(config, seed)
+            reached = summary["time_to_threshold_s"]
+            rows.append(
+                {
+                    "experiment": name,
+                    "seed": seed,
+                    "num_envs": config.env.num_envs,
+                    "raw_batch_steps_per_s": raw,
+                    "env_steps_per_s": stepping,
+                    "env_over_raw": stepping / raw,
+                    "train_steps_per_s": summary["steps_per_s"] * robot.decimation,
+                    # Of training's wall time, the share spent stepping the environment (at the rate
+                    # measured without learning); the rest is PPO's updates and inference.
+                    "simulation_share": summary["steps_per_s"] * robot.decimation / stepping,
+                    "iterations": summary.get("iterations"),
+                    "train_wall_time_s": summary["train_wall_time_s"],
+                    "time_to_threshold_s": reached,
+                    "final_success_rate": summary["success_rate"],
+                    "target_success": threshold,
+                    "target_time_s": budget,
+                    "within_target": reached is not None and reached <= budget,
+                }
+            )
+    _print_train(rows)
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(rows, indent=2))
     return 0
+
+
+def _print_train(rows: list[dict]) -> None:
+    print(
+        f"{'experiment':<10} {'seed':>4} {'raw batch':>12} {'env step':>12} {'ratio':>6} {'train':>12} {'to target':>10} {'final':>6} {'sim':>5}  target"
+    )
+    for r in rows:
+        reach = "never" if r["time_to_threshold_s"] is None else f"{r['time_to_threshold_s']:.0f} s"
+        print(
+            f"{r['experiment']:<10} {r['seed']:>4} {r['raw_batch_steps_per_s']:>10.0f}/s {r['env_steps_per_s']:>10.0f}/s {r['env_over_raw']:>6.0%}"
+            f" {r['train_steps_per_s']:>10.0f}/s {reach:>10} {r['final_success_rate']:>6.0%} {r['simulation_share']:>5.0%}"
+            f"  {r['target_success']:.0%} in {r['target_time_s']:.0f} s"
+        )
+    for name in dict.fromkeys(r["experiment"] for r in rows):
+        mine = [r for r in rows if r["experiment"] == name]
+        times = sorted(r["time_to_threshold_s"] for r in mine if r["time_to_threshold_s"] is not None)
+        finals = sorted(r["final_success_rate"] for r in mine)
+        spread = f"; to target median {np.median(times):.0f} s, max {times[-1]:.0f} s" if times else ""
+        print(
+            f"{name}: {sum(r['within_target'] for r in mine)} of {len(mine)} seeds reached"
+            f" {mine[0]['target_success']:.0%} within {mine[0]['target_time_s']:.0f} s{spread};"
+            f" final success min {finals[0]:.0%}, median {np.median(finals):.0%}"
+        )
+    print(
+        "(steps are physics steps; 'to target' is training wall time until a quick evaluation reached the target,"
+        " training stopping there; 'sim' is the share of training wall time spent stepping the environment,"
+        " the rest is learning)"
+    )
 
 
 def bare_pinocchio_rate(robot, seconds: float = 2.0) -> float:
@@ -283,6 +319,9 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="bench", required=True)
     p = sub.add_parser("train", help="training and stepping speed per task")
     p.add_argument("--experiments", nargs="+", default=list(TARGETS), help="experiments (pipeline/configs/NAME.toml)")
+    p.add_argument(
+        "--seeds", nargs="+", type=int, default=list(range(1, 11)), help="training seeds per experiment (default 1-10)"
+    )
     p.add_argument("--json", type=Path, help="also write the rows as JSON")
     p = sub.add_parser("eval", help="paired-evaluation wall time and proxy step rate")
     p.add_argument("--policy", type=Path, required=True, help="a cartpole policy folder (make train)")
@@ -301,7 +340,7 @@ def main(argv: list[str] | None = None) -> int:
         return bench_eval(args.policy, args.episodes)
     if args.bench == "memory":
         return bench_memory(args.experiment, args.variants, args.iterations, args.episodes, args.repeats, args.json)
-    return bench_train(args.experiments, args.json)
+    return bench_train(args.experiments, args.seeds, args.json)
 
 
 if __name__ == "__main__":

@@ -31,6 +31,8 @@ def _config(folder: Path, iterations: int, episodes: int) -> Path:
     """The shipped cart-pole config with the benchmark's [sweep] section."""
     text = (CONFIGS / "cartpole.toml").read_text()
     text = re.sub(r"(?ms)^\[sweep\]\n.*?(?=^\[|\Z)", "", text)
+    # A fixed amount of work per cell: every cell trains its --iterations (no stop at the threshold).
+    text = text.replace("stop_at_threshold = true\n", "")
     sweep = (
         f'[sweep]\nlevels = ["none", "low"]\nseeds = [1, 2]\niterations = {iterations}\nepisodes = {episodes}\n'
         'robustness_episodes = 0\ntargets = ["pybullet", "proxy-mild"]\n'

@@ -161,7 +161,13 @@ def _print_answer(summary: dict) -> None:
 
     record = SweepSummary.from_dict(summary)
     for target, answer in (record.answer or {}).items():
-        print(f"answer: {answer.sentence(target)}")
+        versus = (answer.versus_none or {}).get(answer.recommended)
+        against = (
+            ""
+            if versus is None
+            else f"; {answer.recommended} - none {versus.value:+.3f}{_ci(versus.as_dict(), '+.3f')}"
+        )
+        print(f"answer: {answer.sentence(target)}{against}")
     if record.unconverged:
         print(
             f"{len(record.unconverged)} cell(s) did not reach the success threshold within their budget and are "
@@ -169,12 +175,39 @@ def _print_answer(summary: dict) -> None:
         )
 
 
+def _print_memory_curves(summary: dict) -> None:
+    """Per memory variant but the reference and robustness parameter (latency and motor lag first):
+    the paired score difference at the last, most severe swept value, and the values where its CI
+    lies wholly above or below 0; the whole curve is in summary.json and the report."""
+    for variant, entry in summary.get("memory", {}).items():
+        for parameter, curve in (entry.get("curves") or {}).items():
+            compared = [
+                (v, p) for v, p in zip(curve["severities"], curve["points"], strict=True) if p.get("score_difference")
+            ]
+            if not compared:
+                continue  # the reference, or no paired cells
+            value, point = compared[-1]
+            d = point["score_difference"]
+            above = [f"{v:g}" for v, p in compared if p["score_difference"]["ci_low"] > 0]  # NaN: neither
+            below = [f"{v:g}" for v, p in compared if p["score_difference"]["ci_high"] < 0]
+            where = [f"CI {side} 0 at {', '.join(vs)}" for side, vs in (("above", above), ("below", below)) if vs]
+            print(
+                f"memory {variant} vs {point['versus']} along {parameter}: {d['value']:+.3f}{_ci(d, '+.3f')} at "
+                f"{value:g}; {'; '.join(where) or 'no CI excludes 0'} ({point['paired_policies']} cell pairs)"
+            )
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from pipeline.config import load_config
     from pipeline.stages.sweep import sweep
 
     summary = sweep(
-        load_config(args.config), args.out, executor=args.executor, address=args.address, workers=args.workers
+        load_config(args.config),
+        args.out,
+        executor=args.executor,
+        address=args.address,
+        workers=args.workers,
+        analyse_only=args.analyse_only,
     )
     failed = [c["cell"] for c in summary["cells"] if c.get("status") != "ok"]
     for level, targets in summary["levels"].items():
@@ -194,6 +227,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                 f"memory {variant}: {target} score {m['score']['value']:.3f}{_ci(m['score'], '.3f')}{versus}"
                 f" ({m['policies']} policies)"
             )
+    _print_memory_curves(summary)
     for target, c in summary["correlation"].items():
         print(
             f"{target:<18} SRCC {c['spearman']:+.2f}{_ci(c.get('spearman_ci'), '+.2f')}  "
@@ -394,6 +428,12 @@ def _add_sweep_parser(sub) -> None:
     )
     p.add_argument(
         "--executor", choices=("process", "ray"), default="process", help="local process pool (default) or Ray"
+    )
+    p.add_argument(
+        "--analyse-only",
+        action="store_true",
+        help="run no cell: summarise the finished cells in --out as they are (e.g. after an upgrade of the"
+        " analysis, which would otherwise retrain every cell: the cells' hashes include the code)",
     )
     p.add_argument(
         "--address",

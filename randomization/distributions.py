@@ -12,6 +12,14 @@ torque_limit_scale (n, A), foot_friction_scale (n, 1) for legged robots (nothing
 each as one ``rng.uniform`` call in C order; then, for floating-base robots only, base_payload_kg (n,). A neutral range still
 draws, so narrowing or widening one range never shifts the samples of the others.
 ``sample_latency`` is one ``rng.integers`` call of shape (n,).
+The actuator dynamics (motor_time_constant_s, then torque_speed_limit, each (n, 1): one motor type per
+environment, shared by its actuated joints) are drawn last, always, from a child generator of ``rng``
+(``rng.spawn(1)[0]``, spawned once per call): spawning leaves ``rng``'s own stream untouched, so these
+draws shift nothing that is drawn from ``rng`` after ``sample_params`` either (the environment draws
+latency, noise and bias from the same generator next) -- configs without them sample bit for bit as
+before they existed.
+
+``matched-<profile>`` (``resolve``) is a level centred on a reality profile (``matched``).
 """
 
 from __future__ import annotations
@@ -22,7 +30,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from randomization.params import NEUTRAL, PARAM_FIELDS, ParamBatch, ParamError
+from randomization.params import MOTOR_FIELDS, NEUTRAL, PARAM_FIELDS, ParamBatch, ParamError
+from randomization.profiles import PROFILES, RealityProfile
 
 if TYPE_CHECKING:
     from robots import Robot
@@ -109,6 +118,14 @@ class DomainRandomization:
     """Magnitude of a random horizontal + vertical force impulse on a random link, N; >= 0."""
     push_probability: Range = _ZERO
     """Probability of a push at each control step; in [0, 1]."""
+    motor_time_constant_s: Range = _ZERO
+    """First-order lag between the commanded (saturated) and the applied torque, s, one draw per
+    environment for all its actuators; >= 0 (0: none). The proxy's ``motor_time_constant_s``."""
+    torque_speed_limit: Range = _ZERO
+    """Torque-speed limit, one draw per environment for all its actuators: the torque available in
+    the direction of motion falls linearly to 0 at this multiple of each joint's URDF velocity limit
+    (the proxy's ``torque_speed_limit``). 0 = none, and small values are the *strongest* limits, so
+    a range is either [0, 0] or lies above 0."""
 
     def validate(self, where: str = "randomization") -> DomainRandomization:
         """Raise ParamError naming ``where.<field>`` for any impossible range; returns self."""
@@ -118,10 +135,19 @@ class DomainRandomization:
             if not isinstance(r, Range):
                 raise ParamError(f"{key}: expected a Range, got {r!r}")
             r.validate(key, **_CONSTRAINTS[f.name])
+        _check_speed_limit(self.torque_speed_limit, f"{where}.torque_speed_limit")
         return self
 
     def to_dict(self) -> dict[str, list[float]]:
-        return {f.name: [getattr(self, f.name).low, getattr(self, f.name).high] for f in fields(self)}
+        """``{field: [low, high]}``; the actuator dynamics only when not [0, 0] (``from_dict`` reads an
+        absent field as neutral), so the recorded config of a run without them -- a policy folder's
+        config, a sweep cell's hash -- is what it was before they existed."""
+        out = {}
+        for f in fields(self):
+            r = getattr(self, f.name)
+            if f.name not in MOTOR_FIELDS or (r.low, r.high) != (0.0, 0.0):
+                out[f.name] = [r.low, r.high]
+        return out
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "randomization") -> DomainRandomization:
@@ -142,6 +168,10 @@ class DomainRandomization:
             base_mass = next(li.mass_kg for li in robot.urdf.inertials if li.name == robot.base_link)
             payload = self.base_payload_kg.sample(rng, n)
             batch.link_mass_scale[:, base] *= 1.0 + payload / base_mass
+        # A child generator: rng's own stream stays as it was (the module docstring).
+        motor = rng.spawn(1)[0]
+        for name in MOTOR_FIELDS:
+            getattr(batch, name)[...] = getattr(self, name).sample(motor, (n, 1))
         batch.validate(robot)
         return batch
 
@@ -154,8 +184,9 @@ class DomainRandomization:
     def scaled(self, factor: float) -> DomainRandomization:
         """Every range scaled about its neutral value (1 for scales, 0 otherwise) by ``factor``.
 
-        Latency bounds are rounded to whole steps and the push probability clipped to [0, 1];
-        the result is validated (a factor that pushes a scale to <= 0 raises ParamError).
+        Latency bounds are rounded to whole steps and the push probability clipped to [0, 1]; the
+        torque-speed limit scales as a severity (``_scaled_speed_limit``: its limits divide by
+        ``factor``); the result is validated (a factor that pushes a scale to <= 0 raises ParamError).
         """
         if isinstance(factor, bool) or not isinstance(factor, (int, float)) or not math.isfinite(factor) or factor < 0:
             raise ParamError(f"randomization.scale: factor must be a finite number >= 0, got {factor!r}")
@@ -166,8 +197,26 @@ class DomainRandomization:
                 r = Range(float(math.floor(r.low + 0.5)), float(math.floor(r.high + 0.5)))
             elif f.name == "push_probability":
                 r = Range(min(max(r.low, 0.0), 1.0), min(max(r.high, 0.0), 1.0))
+            elif f.name == "torque_speed_limit":
+                r = _scaled_speed_limit(getattr(self, f.name), factor)
             out[f.name] = r
         return DomainRandomization(**out).validate()
+
+
+def _scaled_speed_limit(r: Range, factor: float) -> Range:
+    """A torque-speed limit range scaled as a severity: 1 / limit (0 = none) scales about 0, so the
+    limits themselves divide by ``factor`` (widening makes them stronger; factor 0: none)."""
+    if r.high == 0.0 or factor == 0:
+        return _ZERO
+    return Range(r.low / factor, r.high / factor)
+
+
+def _check_speed_limit(r: Range, key: str) -> None:
+    if r.high > 0 and r.low <= 0:
+        raise ParamError(
+            f"{key}: 0 means no limit and values near 0 the strongest ones: "
+            f"low must be > 0 unless the range is [0, 0], got [{r.low:g}, {r.high:g}]"
+        )
 
 
 _SCALES = ("link_mass_scale", "link_inertia_scale", "pd_gain_scale", "torque_limit_scale", "foot_friction_scale")
@@ -186,6 +235,8 @@ _CONSTRAINTS: dict[str, dict] = {
             "obs_noise_scale",
             "obs_bias_scale",
             "push_force_n",
+            "motor_time_constant_s",
+            "torque_speed_limit",
         )
     },
     "action_latency_steps": {"min_value": 0.0, "integer": True},
@@ -275,8 +326,78 @@ PRESETS: dict[str, DomainRandomization] = {
 """Named DR levels: "low" is roughly the spread of a well-identified robot; "medium" doubles it, "high" triples it."""
 
 
+MATCHED = "matched"
+"""The level ``matched-<profile>``: DR centred on one of ``PROFILES`` (``matched``)."""
+MATCHED_WIDTH = "low"
+"""The preset whose range widths a matched level takes (a well-identified robot's spread)."""
+MATCHED_MOTOR_HALF_WIDTH = 0.25
+"""Half-width of a matched level's actuator ranges, relative to the profile's value ("low" has none)."""
+MATCHED_LATENCY_HALF_WIDTH_STEPS = 1
+"""Half-width of a matched level's latency range, whole control steps (clipped at 0)."""
+
+
+def matched(profile: RealityProfile) -> DomainRandomization:
+    """DR centred on ``profile``: every quantity DR can express, centred on the profile's value.
+
+    Widths: each range has the width of the ``MATCHED_WIDTH`` preset's (``low``), centred on the profile
+    (clipped at 0 where a range must be >= 0); the actuator dynamics +-``MATCHED_MOTOR_HALF_WIDTH`` of the
+    profile's value; latency +-``MATCHED_LATENCY_HALF_WIDTH_STEPS`` steps. What DR cannot express is left
+    out -- the payload (a fraction of one link's mass: no robot here to turn it into kg), stiction, the
+    proxy's timestep, the ground's compliance, foot radius, slope and tiles, control-period jitter and
+    quantisation -- and pushes are off (a profile has none): the upper reference of what DR can reach.
+    """
+    phys, loop = profile.physics, profile.loop
+    centres = {
+        "link_mass_scale": 1.0 + phys.mass_error,
+        "link_com_offset_m": phys.com_offset_m,
+        "link_inertia_scale": 1.0 + phys.inertia_error,
+        "joint_damping_delta": phys.viscous_damping,
+        "joint_friction_delta": phys.coulomb_friction,
+        "joint_armature_delta": phys.armature_error,
+        "pd_gain_scale": 1.0 + phys.pd_gain_error,
+        "torque_limit_scale": phys.torque_limit_scale,
+        "foot_friction_scale": 1.0 + phys.ground_friction_error,
+        "obs_noise_scale": loop.noise_scale,
+        "obs_bias_scale": loop.bias_scale,
+    }
+    ranges = {}
+    for name, centre in centres.items():
+        width = getattr(PRESETS[MATCHED_WIDTH], name)
+        half = (width.high - width.low) / 2
+        low = max(centre - half, 0.0) if _CONSTRAINTS[name].get("min_value") == 0.0 else centre - half
+        ranges[name] = Range(round(low, 12), round(centre + half, 12))  # round-off out of recorded configs
+    for name in MOTOR_FIELDS:
+        value = float(getattr(profile.proxy, name))
+        half = MATCHED_MOTOR_HALF_WIDTH * value
+        ranges[name] = Range(round(value - half, 12), round(value + half, 12))
+    latency = int(loop.latency_steps)
+    ranges["action_latency_steps"] = Range(
+        float(max(latency - MATCHED_LATENCY_HALF_WIDTH_STEPS, 0)), float(latency + MATCHED_LATENCY_HALF_WIDTH_STEPS)
+    )
+    return DomainRandomization(**ranges).validate(f"randomization.preset {MATCHED}-{profile.name}")
+
+
+def _level(preset: object) -> DomainRandomization:
+    """The DR of a level name: a preset, or ``matched-<profile>``; ParamError, one line, otherwise."""
+    if isinstance(preset, str) and preset in PRESETS:
+        return PRESETS[preset]
+    # "-", not ":": a level names its sweep cells' folders (``matched-moderate-seed1``), and a colon
+    # is not a portable file name character.
+    kind, dash, name = preset.partition("-") if isinstance(preset, str) else ("", "", "")
+    if kind == MATCHED and dash:
+        if name not in PROFILES:
+            raise ParamError(
+                f"randomization.preset: unknown profile {name!r} in {preset!r} (profiles: {', '.join(PROFILES)})"
+            )
+        return matched(PROFILES[name])
+    if kind == MATCHED:
+        raise ParamError(
+            f"randomization.preset: {preset!r} names no profile (matched-<profile>, profiles: {', '.join(PROFILES)})"
+        )
+    raise ParamError(f"randomization.preset: unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+
+
 def resolve(preset: str, overrides: dict | None = None) -> DomainRandomization:
-    """A preset with ``overrides`` (``{field: [low, high] | x}``) replacing its ranges, validated."""
-    if preset not in PRESETS:
-        raise ParamError(f"randomization.preset: unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
-    return replace(PRESETS[preset], **_parse_ranges(overrides or {}, "randomization")).validate()
+    """A level -- a preset, or ``matched-<profile>`` (``matched``) -- with ``overrides``
+    (``{field: [low, high] | x}``) replacing its ranges, validated."""
+    return replace(_level(preset), **_parse_ranges(overrides or {}, "randomization")).validate()

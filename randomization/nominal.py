@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from randomization.distributions import DomainRandomization
-from randomization.params import NEUTRAL, PARAM_FIELDS, ParamBatch, ParamError, PhysicsParams
+from randomization.params import MOTOR_FIELDS, NEUTRAL, PARAM_FIELDS, ParamBatch, ParamError, PhysicsParams
 
 if TYPE_CHECKING:
     from robots import Robot
@@ -31,11 +31,14 @@ if TYPE_CHECKING:
 def compose(nominal: ParamBatch, draw: ParamBatch) -> ParamBatch:
     """``draw`` (N environments, relative to nominal) on top of ``nominal`` (1 or N environments):
     a scale field multiplies, a delta or offset field adds. Composing a neutral draw gives exactly
-    ``nominal`` (x * 1.0 == x, x + 0.0 == x)."""
+    ``nominal`` (x * 1.0 == x, x + 0.0 == x). The actuator dynamics (``MOTOR_FIELDS``) are the
+    draw's: a calibrated nominal (PhysicsParams) holds none of them."""
     out = {}
     for name in PARAM_FIELDS:
         base, value = getattr(nominal, name), getattr(draw, name)
         out[name] = base + value if NEUTRAL[name] == 0.0 else base * value
+    for name in MOTOR_FIELDS:
+        out[name] = np.broadcast_to(getattr(draw, name), out["pd_gain_scale"].shape).copy()
     return ParamBatch(**out)
 
 

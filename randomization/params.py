@@ -21,6 +21,20 @@ model — perturbations never compound):
 - ``torque_limit_scale``: torque limit x scale, per actuated joint.
 - ``foot_friction_scale``: Coulomb coefficient between a foot and the ground = the robot's nominal
   ``ground_friction`` x scale, per foot (legged robots; no columns for the others).
+
+Actuator dynamics (``MOTOR_FIELDS``: ParamBatch only, per actuated joint, 0 = none; the meaning of the
+proxy's ``ProxyTerms`` of the same names, which ``pipeline.sim.mujoco_backend`` states):
+
+- ``motor_time_constant_s``: first-order lag between the commanded (saturated) and the applied
+  torque, s.
+- ``torque_speed_limit``: the torque available in the direction of motion falls linearly from the
+  torque limit at rest to 0 at this multiple of the URDF velocity limit.
+
+They are not in ``PARAM_FIELDS``, for a reason at each of its readers: the critic's privileged
+observation concatenates ``PARAM_FIELDS`` (two more columns per actuator would change every
+config's network), and ``PhysicsParams`` (configs, calibrated nominals, reports) names only
+``PARAM_FIELDS``. Backends that cannot express them refuse non-neutral values by name
+(``Simulator.supported_params``; ``non_nominal`` covers ``BATCH_FIELDS``).
 """
 
 from __future__ import annotations
@@ -45,8 +59,16 @@ JOINT_FIELDS = ("joint_damping_delta", "joint_friction_delta", "joint_armature_d
 ACTUATOR_FIELDS = ("pd_gain_scale", "torque_limit_scale")
 FOOT_FIELDS = ("foot_friction_scale",)
 PARAM_FIELDS = LINK_FIELDS + JOINT_FIELDS + ACTUATOR_FIELDS + FOOT_FIELDS
-NEUTRAL: dict[str, float] = {name: 0.0 if name.endswith(("_delta", "_offset_m")) else 1.0 for name in PARAM_FIELDS}
-"""The value of each field that leaves the robot nominal: 1 for scales, 0 for deltas and offsets."""
+MOTOR_FIELDS = ("motor_time_constant_s", "torque_speed_limit")
+"""Actuator dynamics, per actuated joint: ParamBatch fields outside PARAM_FIELDS (module docstring)."""
+BATCH_FIELDS = PARAM_FIELDS + MOTOR_FIELDS
+"""Every ParamBatch field."""
+NEUTRAL: dict[str, float] = {
+    **{name: 0.0 if name.endswith(("_delta", "_offset_m")) else 1.0 for name in PARAM_FIELDS},
+    **dict.fromkeys(MOTOR_FIELDS, 0.0),
+}
+"""The value of each field that leaves the robot nominal: 1 for scales, 0 for deltas, offsets and the
+actuator dynamics (0 = none)."""
 
 
 @dataclass(frozen=True)
@@ -116,6 +138,15 @@ class ParamBatch:
     pd_gain_scale: np.ndarray  # (N, A)
     torque_limit_scale: np.ndarray  # (N, A)
     foot_friction_scale: np.ndarray  # (N, F)
+    motor_time_constant_s: np.ndarray | None = None  # (N, A); None: neutral (0), as when built without it
+    torque_speed_limit: np.ndarray | None = None  # (N, A); None: neutral (0)
+
+    def __post_init__(self):
+        # Optional, so that code building a batch from PARAM_FIELDS alone (a profile's compose) still
+        # does: the actuator dynamics are then none.
+        for name in MOTOR_FIELDS:
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.zeros(self.pd_gain_scale.shape))
 
     @property
     def num_envs(self) -> int:
@@ -139,6 +170,8 @@ class ParamBatch:
             "pd_gain_scale": (n, na),
             "torque_limit_scale": (n, na),
             "foot_friction_scale": (n, len(robot.feet)),
+            "motor_time_constant_s": (n, na),
+            "torque_speed_limit": (n, na),
         }
         return cls(**{k: np.full(s, NEUTRAL[k]) for k, s in shapes.items()})
 
@@ -179,16 +212,21 @@ class ParamBatch:
     @classmethod
     def concatenate(cls, batches: list[ParamBatch] | tuple[ParamBatch, ...]) -> ParamBatch:
         """One batch holding the environments of ``batches`` in order."""
-        return cls(**{name: np.concatenate([getattr(b, name) for b in batches]) for name in PARAM_FIELDS})
+        return cls(**{name: np.concatenate([getattr(b, name) for b in batches]) for name in BATCH_FIELDS})
 
     def non_nominal(self) -> tuple[str, ...]:
-        """Fields that differ from nominal in any environment."""
-        return tuple(name for name in PARAM_FIELDS if np.any(getattr(self, name) != NEUTRAL[name]))
+        """Fields that differ from nominal in any environment (the actuator dynamics included)."""
+        return tuple(name for name in BATCH_FIELDS if np.any(getattr(self, name) != NEUTRAL[name]))
 
     def validate(self, robot: Robot) -> None:
-        for name in PARAM_FIELDS:
+        for name in BATCH_FIELDS:
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ParamError(f"{name}: values must be finite")
+        for name in MOTOR_FIELDS:
+            if getattr(self, name).shape != self.pd_gain_scale.shape:
+                raise ParamError(f"{name}: expected shape {self.pd_gain_scale.shape} (N, actuated joints)")
+            if np.any(getattr(self, name) < 0):
+                raise ParamError(f"{name}: values must be >= 0 (0 = none)")
         for name in (
             "link_mass_scale",
             "link_inertia_scale",

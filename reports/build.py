@@ -54,7 +54,8 @@ def _figures(
     loaded: list[ReportInput], evaluations: list[Evaluation], traced: Evaluation | None, memory: list[dict]
 ) -> dict:
     """The report's figures by section; a section without data has none. ``memory``: the memory
-    tables (:func:`reports.tables.memory_tables`), whose first sweep gets the memory figure."""
+    tables (:func:`reports.tables.memory_tables`), whose first sweep gets the memory figures (by
+    target, and along the robustness sweeps when its cells have them)."""
     rows, domains, values = tables.gap_matrix(loaded)
     figs = {"gaps": figures.gap_heatmap(rows, domains, values, "policy / DR level")}
     sweep = next((i for i in loaded if i.kind == "sweep"), None)
@@ -65,6 +66,7 @@ def _figures(
     }
     if memory:
         optional["memory"] = figures.memory(memory[0])
+        optional["memory-curves"] = figures.memory_curves(memory[0])
     if traced is not None:
         optional["trajectories"] = figures.trajectories(traced, TRAJECTORY_EPISODE)
         optional["gait"] = figures.gait(traced, TRAJECTORY_EPISODE)  # legged robots only

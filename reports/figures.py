@@ -395,6 +395,48 @@ def memory(table: dict) -> go.Figure | None:
     return fig
 
 
+def _curve_trace(name: str, values: list, estimates: list[dict | None], color: str, first: bool) -> go.Scatter:
+    """One variant's line along one robustness parameter (values without a point left out)."""
+    kept = [(v, e) for v, e in zip(values, estimates, strict=True) if e is not None]
+    return go.Scatter(
+        x=[v for v, _ in kept],
+        y=[e["value"] for _, e in kept],
+        error_y=_error_bars([e for _, e in kept]),
+        mode="lines+markers",
+        line={"color": color},
+        name=esc(name),
+        legendgroup=esc(name),
+        showlegend=first,
+        hovertemplate=f"{esc(name)}<br>%{{x}}: %{{y:+.3f}}<extra></extra>",
+    )
+
+
+def memory_curves(table: dict) -> go.Figure | None:
+    """One sweep's memory variants along its robustness sweeps (``table["curves"]``:
+    :func:`reports.tables.memory_curve_tables`): per parameter, a panel of each variant's proxy score
+    by swept value and one of each non-reference variant's paired difference from the reference."""
+    curves = table["curves"]
+    if not curves:
+        return None
+    reference = table["reference"]
+    titles = [esc(t) for c in curves for t in (f"{c['parameter']}: score", f"{c['parameter']}: − {reference}")]
+    fig = make_subplots(rows=len(curves), cols=2, subplot_titles=titles, vertical_spacing=0.3 / len(curves))
+    colors = {r.memory: _color(i) for i, r in enumerate(curves[0]["rows"])}
+    for k, curve in enumerate(curves):
+        for r in curve["rows"]:
+            color = colors.setdefault(r.memory, _color(len(colors)))
+            fig.add_trace(_curve_trace(r.memory, curve["swept"], r.scores, color, k == 0), row=k + 1, col=1)
+            if r.differences is not None:
+                trace = _curve_trace(r.memory, curve["swept"], r.differences, color, False)
+                fig.add_trace(trace, row=k + 1, col=2)
+        fig.add_hline(y=0, line={"color": "grey", "dash": "dot", "width": 1}, row=k + 1, col=2)
+        fig.update_xaxes(title_text=esc(curve["parameter"]), row=k + 1)
+    fig.update_yaxes(title_text="proxy score", col=1)
+    fig.update_yaxes(title_text=f"score − {esc(reference)}", col=2)
+    fig.update_layout(**LAYOUT, height=300 * len(curves) + 80)
+    return fig
+
+
 def trajectories(evaluation: Evaluation, episode: int = 0) -> go.Figure | None:
     table = evaluation.trajectories
     if table is None or table.empty:

@@ -215,15 +215,70 @@ def memory_tables(inputs: list[ReportInput]) -> list[dict]:
                         rows.append(_memory_row(memory, level, gap, None))
             tables[target] = rows
         out.append(
-            {"name": report_input.name, "reference": summary.memory_reference, "levels": levels, "targets": tables}
+            {
+                "name": report_input.name,
+                "reference": summary.memory_reference,
+                "levels": levels,
+                "targets": tables,
+                "curves": memory_curve_tables(summary),
+            }
         )
     return out
+
+
+@dataclass(frozen=True)
+class MemoryCurveRow:
+    """One memory variant along one robustness parameter, per swept value of its table (None: no
+    point of the variant at that value)."""
+
+    memory: str
+    scores: list[dict | None]
+    """Proxy score at each value, crossed CI over the variant's policies and the point's episodes."""
+    differences: list[dict | None] | None
+    """Score minus the reference variant's, paired by (DR level, seed) and episode (None: the
+    reference itself)."""
+    paired_policies: int | None
+    """The most (DR level, seed) pairs any value's difference is over (None: the reference)."""
+
+
+def memory_curve_tables(summary) -> list[dict]:
+    """A memory sweep's variants along each robustness parameter (``MemoryVariant.curves``, in the
+    summary's order: latency and motor lag first): the parameter, the swept values any variant has
+    a point at, and a :class:`MemoryCurveRow` per variant. Empty without robustness points."""
+    parameters = list(dict.fromkeys(p for v in summary.memory.values() for p in v.curves or {}))
+    out = []
+    for parameter in parameters:
+        curves = {m: v.curves[parameter] for m, v in summary.memory.items() if parameter in (v.curves or {})}
+        values = list(dict.fromkeys(s for c in curves.values() for s in c.severities))
+        rows = []
+        for memory, curve in curves.items():
+            at = dict(zip(curve.severities, curve.points, strict=True))
+            points = [at.get(s) for s in values]
+            compared = memory != summary.memory_reference
+            rows.append(
+                MemoryCurveRow(
+                    memory,
+                    [None if p is None else p.score.as_dict() for p in points],
+                    [_difference(p) for p in points] if compared else None,
+                    max((p.paired_policies or 0 for p in points if p is not None), default=0) if compared else None,
+                )
+            )
+        out.append({"parameter": parameter, "swept": values, "rows": rows})
+    return out
+
+
+def _difference(point) -> dict | None:
+    if point is None or point.score_difference is None:
+        return None
+    d = point.score_difference.as_dict()
+    return {**d, "excludes_zero": bool(d["ci_low"] > 0 or d["ci_high"] < 0)}  # NaN bounds: False
 
 
 def answer_tables(inputs: list[ReportInput]) -> list[dict]:
     """Per sweep input with an answer (``SweepSummary.answer``): its name, DR levels, unconverged
     cells, and per target (in domain order) the answer's sentence, the recommended level, whether it
-    beats the runner-up, and each level's target score and success (None: no converged cell)."""
+    beats the runner-up, each level's difference from no randomisation (``versus_none``; empty without
+    a ``none`` level) and each level's target score and success (None: no converged cell)."""
     out = []
     for report_input in inputs:
         summary = report_input.summary
@@ -240,6 +295,7 @@ def answer_tables(inputs: list[ReportInput]) -> list[dict]:
                     "sentence": answer.sentence(target),
                     "recommended": answer.recommended,
                     "better": answer.better,
+                    "versus_none": {level: v.as_dict() for level, v in (answer.versus_none or {}).items()},
                     "levels": {
                         level: None
                         if s is None

@@ -92,13 +92,15 @@ def tree_urdf() -> str:
 
 
 def tiny(name: str = "cartpole", **train_overrides) -> Config:
-    """The shipped config of experiment ``name``, shrunk to seconds of training."""
+    """The shipped config of experiment ``name``, shrunk to seconds of training: exactly its
+    iterations (no quick evaluations, so no stop at the threshold) unless ``train_overrides`` say."""
     config = load_config(CONFIGS / f"{name}.toml")
+    train = {"eval_episodes": 8, "eval_interval": 0, "stop_at_threshold": False, **train_overrides}
     return dataclasses.replace(
         config,
         env=dataclasses.replace(config.env, num_envs=32),
         ppo=dataclasses.replace(config.ppo, num_steps_per_env=8),
-        train=dataclasses.replace(config.train, eval_episodes=8, eval_interval=0, **train_overrides),
+        train=dataclasses.replace(config.train, **train),
     )
 
 

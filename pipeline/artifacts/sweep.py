@@ -164,6 +164,23 @@ class MemoryGap(Record):
 
 
 @record
+class MemoryCurve(Record):
+    """One memory variant along one robustness-sweep parameter (each point the parameter pushed
+    alone over the nominal proxy profile), over every DR level of the sweep.
+
+    Each point is a :class:`MemoryGap` in that point's world, its crossed CIs and its pairing with
+    the reference variant (by DR level, seed and episode) as over the targets; its ``gap`` is taken
+    from the curve's nominal point, not from the source: the nominal point minus this point, the
+    loss along the curve (``gap_difference`` negative: memory loses less). A sweep point runs fewer
+    episodes than the source, from another batch, so only points of one curve share episodes."""
+
+    severities: tuple[float, ...] = key(ListOf(NUMBER))
+    """The swept values with a point, in the robustness grid's order (the nominal value first)."""
+    points: tuple[MemoryGap, ...] = key(ListOf(Nested(MemoryGap)))
+    """One comparison per value of ``severities``."""
+
+
+@record
 class MemoryVariant(Record):
     """One policy memory variant of a sweep with a memory axis."""
 
@@ -177,6 +194,10 @@ class MemoryVariant(Record):
     train_s_per_iteration: float | None = key(Nullable(NUMBER))
     """Mean training wall time per PPO iteration over those cells (null: none finished); cells share
     the machine with the sweep's other cells, so compare variants within one sweep."""
+    curves: dict[str, MemoryCurve] | None = key(MappingOf(Nested(MemoryCurve)), optional=True)
+    """Per robustness-sweep parameter the cells were evaluated along (latency and motor lag first,
+    then the robustness grid's order; converged cells only): the variant along its curve. Absent
+    in a sweep without robustness points (``[sweep] robustness_episodes = 0``) and in older outputs."""
 
 
 @record
@@ -221,6 +242,10 @@ class TargetAnswer(Record):
     better: bool = key(BOOL)
     """The difference's whole CI lies above 0: ``recommended`` beats ``runner_up``. False: no level
     is better (the CI covers 0, or there is no interval: one paired seed)."""
+    versus_none: dict[str, Estimate] | None = key(MappingOf(ESTIMATE), optional=True)
+    """Per DR level but ``none`` (grid order): its target score minus no randomisation's (the level
+    ``"none"``), paired as ``difference``: does randomising pay in this target (Peng et al., 2018)?
+    Absent when the sweep has no converged ``none`` cell."""
 
     def sentence(self, target: str) -> str:
         """The answer in one line: "medium beats low by +0.120 [+0.050, +0.190] in proxy-moderate",

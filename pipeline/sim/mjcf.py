@@ -167,11 +167,15 @@ MIMIC_IMPEDANCE = 0.9999
 """solimp d of the mimic joints' equality constraints: mjMAXIMP, the stiffest MuJoCo allows."""
 MIMIC_TIMECONST_STEPS = 2
 """solref time constant of the mimic equalities, in timesteps (refsafe's minimum)."""
+MOTOR_DYNPRM_UNSET = 0.0
+"""dynprm[0] of a lagged motor as compiled: MuJoCo floors a filter's time constant at mjMINVAL, so 0 is
+no lag (the applied torque is the input within round-off) until the backend writes each environment's."""
 
 
-def build_spec(robot: Robot, tiles: TileField | None = None) -> mujoco.MjSpec:
+def build_spec(robot: Robot, tiles: TileField | None = None, motor_dynamics: bool = False) -> mujoco.MjSpec:
     """The robot's model: exactly as before with ``tiles`` None (the plane); a floating-base robot on
-    ``tiles``' boxes otherwise (see "Uneven ground" in the module docstring)."""
+    ``tiles``' boxes otherwise (see "Uneven ground" in the module docstring). ``motor_dynamics``: torque
+    actuators with a first-order lag (``_add_actuators``) instead of the native PD / torque ones."""
     root = ET.fromstring(robot.urdf.physics_urdf)
     ext = ET.SubElement(root, "mujoco")
     ET.SubElement(ext, "compiler", _COMPILER)
@@ -200,7 +204,7 @@ def build_spec(robot: Robot, tiles: TileField | None = None) -> mujoco.MjSpec:
     spec.option.gravity = [0.0, 0.0, -9.81]
     _add_joints_and_sensors(spec, robot)
     _stiffen_mimics(spec, robot)
-    _add_actuators(spec, robot)
+    _add_actuators(spec, robot, motor_dynamics)
     _add_foot_sensors(spec, robot, tiles)
     return spec
 
@@ -267,12 +271,27 @@ def mimic_addresses(model: mujoco.MjModel, robot: Robot) -> tuple[np.ndarray, np
     )
 
 
-def _add_actuators(spec: mujoco.MjSpec, robot: Robot) -> None:
-    """One joint actuator per actuated joint: the command semantics of ``pipeline.sim.base``."""
+def _add_actuators(spec: mujoco.MjSpec, robot: Robot, motor_dynamics: bool = False) -> None:
+    """One joint actuator per actuated joint: the command semantics of ``pipeline.sim.base``.
+
+    With ``motor_dynamics``, every actuator is instead a torque motor behind a first-order lag, the
+    proxy's motor: its input (ctrl) is the saturated torque of the command law, which the backend
+    computes at every physics step (``mujoco_backend``, "Actuator dynamics"), its activation the
+    applied torque, force = act (gain 1, no bias), dynamics filterexact with the time constant in
+    dynprm[0] (per environment; ``MOTOR_DYNPRM_UNSET`` until the backend writes it) and actearly, so
+    that a step applies the torque its own update reached (the proxy's order); forcerange is the
+    torque limit at rest, which the backend narrows per step for a torque-speed limit.
+    """
     for name, kp, kd, limit in zip(robot.actuated, robot.kp, robot.kd, robot.torque_limit, strict=True):
         act = spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
-        if robot.actuator_kind == "pd":
+        if motor_dynamics:
+            act.gainprm[0] = 1.0
+            act.biastype = mujoco.mjtBias.mjBIAS_NONE
+            act.dyntype = mujoco.mjtDyn.mjDYN_FILTEREXACT
+            act.dynprm[0] = MOTOR_DYNPRM_UNSET
+            act.actearly = True
+        elif robot.actuator_kind == "pd":
             # force = kp * ctrl - kp * q - kd * qd, explicit under Euler: the PD law at physics rate.
             act.gainprm[0] = kp
             act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
@@ -452,8 +471,8 @@ def foot_sensor(link: str) -> str:
     return f"{link}_contact"
 
 
-def build_model(robot: Robot, tiles: TileField | None = None) -> mujoco.MjModel:
+def build_model(robot: Robot, tiles: TileField | None = None, motor_dynamics: bool = False) -> mujoco.MjModel:
     try:
-        return build_spec(robot, tiles).compile()
+        return build_spec(robot, tiles, motor_dynamics).compile()
     except ValueError as exc:
         raise RobotError(f"{robot.name}: MuJoCo cannot compile the model ({str(exc).splitlines()[0]})") from None

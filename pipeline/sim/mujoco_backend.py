@@ -20,6 +20,44 @@ friction reaches the foot-tile contacts through the foot spheres' expanded ``geo
 priority decides, ``mjcf.py``), the plane beyond the field through its pairs as before. Building the
 world again is cheap (64 environments: 0.04 s; 1024: 0.5 s); without the call nothing of it exists and
 the flat model is built and stepped exactly as before (checked bit for bit against the previous code).
+
+Actuator dynamics (``ParamBatch.motor_time_constant_s`` and ``torque_speed_limit``, the proxy's motor;
+``proxy_backend``): while every environment has both at 0 (every config without them) nothing of this
+exists -- the model's actuators are the native PD / torque ones and ``step`` is one batch call, as before
+(checked bit for bit against the code before them: compiled model bytes, DR draws, episodes and two
+training iterations of the cart-pole and Panda regress configs). The first ``set_params`` with either non-zero in any
+environment rebuilds the model with ``mjcf``'s lagged torque motors (``motor_dynamics``) for good, carrying
+the state over, and from then on ``step`` runs one physics step per batch call:
+
+- the command law is evaluated here at every physics step, at the state the step starts from (where
+  MuJoCo's native PD reads it): u = clip(kp (target - q) - kd qd, +-limit) for PD robots, clip(command,
+  +-limit) for torque robots (``base.actuator_torque``), written to ctrl;
+- lag: the actuator's activation is the applied torque, filtered by MuJoCo's own actuator dynamics
+  (filterexact, dynprm[0] = the environment's time constant, expanded per simulation) with actearly:
+  act <- act + (u - act)(1 - exp(-h / tc)), and the step applies that new act. This lags the torque,
+  not the PD target: a filter on a native PD actuator's ctrl would lag only the target while kp q and
+  kd qd act at once, which is not the motor the proxy models. MuJoCo integrates the lag exactly for a
+  torque held over the step; the proxy steps it by backward Euler, act += h / (tc + h) (u - act), at its
+  own timestep h_p (the robot's / timestep_divisor): an effective time constant of
+  h_p / ln(1 + h_p / tc), e.g. 10.49 ms for tc = 10 ms at h_p = 1 ms, 10.97 ms at 2 ms (calibration's
+  lag fit steps the same way at the robot's timestep). tc = 0 is no lag (MuJoCo floors it at mjMINVAL:
+  the applied torque is u within round-off). A torque robot without a torque-speed limit needs no
+  per-step law (its u is the command, held): its control step stays one batch call;
+- torque-speed limit: MuJoCo has no torque-speed curve, but the proxy's line is a bound on the applied
+  torque given the joint speed v at the step's start, which is what a force range is: before each
+  physics step each environment's actuator_forcerange (expanded) becomes [-T, max(T (1 - v / v0), -T)]
+  for v > 0, its mirror for v < 0 and [-T, T] at rest (T the torque limit, v0 = torque_speed_limit x
+  the URDF velocity limit; no limit where either is 0). It clamps the lagged torque, as the proxy
+  bounds its lagged torque: the same law, at the same point, from the same speed, per physics step
+  (the proxy's at its own timestep h_p). Measured on the Panda under a PD step: MuJoCo and the proxy
+  (divisor 1) agree to 2e-16 rad with the limit alone, 3e-3 rad with a 20 ms lag (4e-16 when MuJoCo's
+  time constant is set to h / ln(1 + h / tc), the proxy's discretisation: the lag is the same law).
+
+Cost: one batch call per physics step, 256 Panda environments on the shared 2 cores: 15.0 ms per
+control step (10 physics steps) native against 17.6 ms for the bare calls; with the command law and
+force ranges in numpy 20-40 % over native (noisy). Other backends: PyBullet and the plain Pinocchio backend refuse non-zero actuator
+dynamics by name (``supported_params``); the proxy takes its own from its profile and drops a
+ParamBatch's (``PhysicsTerms.compose`` rebuilds the batch from the physics fields).
 """
 
 from __future__ import annotations
@@ -38,6 +76,7 @@ from pipeline.sim.base import (
 )
 from pipeline.sim.mjcf import (
     FREE_JOINT,
+    MOTOR_DYNPRM_UNSET,
     TileField,
     build_model,
     foot_geom,
@@ -48,15 +87,19 @@ from pipeline.sim.mjcf import (
 )
 from pipeline.sim.terrain import TileGround
 from randomization import ParamBatch
+from randomization.params import BATCH_FIELDS, MOTOR_FIELDS
 from robots import Robot
 
 
 class MujocoSimulator(Simulator):
     name = "mujoco"
+    supported_params = frozenset(BATCH_FIELDS)
 
     def __init__(self, robot: Robot, num_envs: int, nthread: int = 0):
         super().__init__(robot, num_envs)
         self._nthread = nthread
+        self.motor_dynamics = False
+        """Whether the model has lagged torque motors (the module docstring, "Actuator dynamics")."""
         self.tiles: TileField | None = None
         """The uneven ground's tiles (``set_uneven_ground``), None on the plane."""
         self._slope: np.ndarray | None = None
@@ -91,6 +134,8 @@ class MujocoSimulator(Simulator):
         self._fields["actuator_gainprm"] = self.batch.expand("actuator_gainprm")
         self._fields["actuator_biasprm"] = self.batch.expand("actuator_biasprm")
         self._fields["actuator_forcerange"] = self.batch.expand("actuator_forcerange")
+        if self.motor_dynamics:
+            self._init_motors()
         if robot.floating_base:
             self._init_floating_base()
         self.batch.reset()
@@ -144,10 +189,39 @@ class MujocoSimulator(Simulator):
             self._stepped[ids] = False
 
     def step(self, command: np.ndarray, n_substeps: int | np.ndarray | None = None) -> None:
-        self._ctrl[:, self._act_ids] = self._check_command(command)
-        self.batch.step(nstep=self._common_substeps(n_substeps))  # the batch steps every simulation together
+        command = self._check_command(command)
+        if self.motor_dynamics:
+            self._step_motors(command, self._common_substeps(n_substeps))
+        else:
+            self._ctrl[:, self._act_ids] = command
+            self.batch.step(nstep=self._common_substeps(n_substeps))  # the batch steps every simulation together
         if self.robot.feet:
             self._stepped[:] = True
+
+    def _step_motors(self, command: np.ndarray, nstep: int) -> None:
+        """``nstep`` physics steps of the lagged motors, one batch call each: the saturated command law
+        into ctrl and, with a torque-speed limit, each environment's force range from its joint speed
+        (the module docstring, "Actuator dynamics")."""
+        idx, a = self.robot.actuated_index, self._act_ids
+        q_adr, v_adr = self._qpos_adr[idx], self._dof_adr[idx]
+        limit, pd = self._motor_limit, self.robot.actuator_kind == "pd"
+        if not pd and not self._speed_limited:
+            # A torque command is the same at every physics step: one call does the same steps.
+            self._ctrl[:, a] = np.clip(command, -limit, limit)
+            self.batch.step(nstep=nstep)
+            return
+        forcerange = self._fields["actuator_forcerange"]
+        for _ in range(nstep):
+            v = self._qvel[:, v_adr]
+            raw = self._motor_kp * (command - self._qpos[:, q_adr]) - self._motor_kd * v if pd else command
+            self._ctrl[:, a] = np.clip(raw, -limit, limit)
+            if self._speed_limited:
+                # The proxy's line: driving torque T (1 - |v| / v0), down to -T (braking) beyond v0;
+                # against the motion the full T.
+                along = np.maximum(limit * (1.0 - np.abs(v) / self._zero_torque_speed), -limit)
+                forcerange[:, a, 0] = np.where(v < 0, -along, -limit)
+                forcerange[:, a, 1] = np.where(v > 0, along, limit)
+            self.batch.step(nstep=1)
 
     def apply_link_forces(self, forces_n: np.ndarray) -> None:
         # xfrc_applied acts at the body's centre of mass, in the world frame: what a push is.
@@ -190,16 +264,23 @@ class MujocoSimulator(Simulator):
             raise UnsupportedParamError(
                 f"robot '{self.robot.name}' is fixed to the world: it has no ground to make uneven"
             )
-        tiles = None if ground is None else TileField(ground)
-        model = build_model(self.robot, tiles)
+        self._rebuild(None if ground is None else TileField(ground), self.motor_dynamics)
+
+    def _rebuild(self, tiles: TileField | None, motor_dynamics: bool) -> None:
+        """The model and batch built again (``tiles``, ``motor_dynamics``), with every environment's
+        parameters (``self.params``) and slope applied again and its joint, base and motor state carried over."""
+        model = build_model(self.robot, tiles, motor_dynamics)
         qpos, qvel = self._qpos.copy(), self._qvel.copy()
-        self.tiles = tiles
+        act = self._act.copy() if self.motor_dynamics and motor_dynamics else None
+        self.tiles, self.motor_dynamics = tiles, motor_dynamics
         self._build(model)
         self._apply_params(self.params, np.arange(self.num_envs))
         if self._slope is not None:
             self.set_ground_slope(self._slope)
         self._qpos[:] = qpos
         self._qvel[:] = qvel
+        if act is not None:
+            self._act[:] = act
         self.batch.forward()
 
     def _place_tiles(self) -> None:
@@ -218,7 +299,14 @@ class MujocoSimulator(Simulator):
         self._gravity[:] = gravity_in_plane(slope)
         self.batch.set_const()  # MjOption fields feed mj_setConst (mujoco.batch.Batch.expand)
 
+    def set_params(self, params: ParamBatch, env_ids: np.ndarray | None = None) -> None:
+        super().set_params(params, env_ids)
+        for name in MOTOR_FIELDS:  # outside PARAM_FIELDS, which the base class keeps (randomization.params)
+            getattr(self.params, name)[self._ids(env_ids)] = getattr(params, name)
+
     def _apply_params(self, params: ParamBatch, env_ids: np.ndarray) -> None:
+        if not self.motor_dynamics and any(np.any(getattr(params, name) != 0) for name in MOTOR_FIELDS):
+            self._rebuild(self.tiles, motor_dynamics=True)
         r, f, nom, b, d = (
             self.robot,
             self._fields,
@@ -238,7 +326,9 @@ class MujocoSimulator(Simulator):
         limit = params.torque_limit(r)
         f["actuator_forcerange"][rows, a, 0] = -limit
         f["actuator_forcerange"][rows, a, 1] = limit
-        if r.actuator_kind == "pd":
+        if self.motor_dynamics:
+            self._apply_motors(params, env_ids)
+        elif r.actuator_kind == "pd":
             kp, kd = params.kp(r), params.kd(r)
             f["actuator_gainprm"][rows, a, 0] = kp
             f["actuator_biasprm"][rows, a, 1] = -kp
@@ -253,6 +343,33 @@ class MujocoSimulator(Simulator):
                 f["geom_friction"][rows, self._foot_geom_ids, 0] = mu
         # Masses, inertias and armature feed mj_setConst's derived constants.
         self.batch.set_const(env_ids)
+
+    def _init_motors(self) -> None:
+        """The lagged motors' per-environment fields and the command law's arrays, at the model's
+        nominal until ``_apply_motors`` writes them (``_rebuild`` applies every environment's next)."""
+        r, shape = self.robot, (self.num_envs, len(self.robot.actuated))
+        self._fields["actuator_dynprm"] = self.batch.expand("actuator_dynprm")
+        self._fields["actuator_dynprm"][:, self._act_ids, 0] = MOTOR_DYNPRM_UNSET
+        self._act = self.batch.bind("act")
+        self._motor_kp = np.tile(np.asarray(r.kp, dtype=float), (self.num_envs, 1))
+        self._motor_kd = np.tile(np.asarray(r.kd, dtype=float), (self.num_envs, 1))
+        self._motor_limit = np.tile(np.asarray(r.torque_limit, dtype=float), (self.num_envs, 1))
+        self._zero_torque_speed = np.full(shape, np.inf)
+        self._speed_limited = False
+
+    def _apply_motors(self, params: ParamBatch, env_ids: np.ndarray) -> None:
+        """The lagged motors' parameters of ``env_ids``: time constants into dynprm, and the command
+        law's gains, limits and zero-torque speeds that ``_step_motors`` reads."""
+        r, a = self.robot, self._act_ids
+        self._fields["actuator_dynprm"][env_ids[:, None], a, 0] = params.motor_time_constant_s
+        if r.actuator_kind == "pd":
+            self._motor_kp[env_ids], self._motor_kd[env_ids] = params.kp(r), params.kd(r)
+        self._motor_limit[env_ids] = params.torque_limit(r)
+        velocity = np.array([j.velocity_limit for j in r.joints], dtype=float)[r.actuated_index]
+        # 0 (none) in the limit or in a URDF without a velocity limit: no torque-speed limit, as in the proxy.
+        v0 = params.torque_speed_limit * velocity
+        self._zero_torque_speed[env_ids] = np.where(v0 > 0, v0, np.inf)
+        self._speed_limited = bool(np.isfinite(self._zero_torque_speed).any())
 
     def forward_dynamics(self, state: JointState, joint_torque: np.ndarray) -> np.ndarray:
         self._check_state(state, self.num_envs)

@@ -55,6 +55,7 @@ from pipeline.artifacts.sweep import SWEEP_MEMORY_COLUMN
 from pipeline.artifacts.training import TrainSummary
 from pipeline.config import Config, sweep_memory
 from pipeline.parallel import run_jobs
+from pipeline.sim import set_batch_threads
 from pipeline.stages.sweep_analysis import analyse
 from pipeline.stages.sweep_cells import cell_hashes, code_digest, pack, ray_runtime_env, unpack
 from randomization.distributions import resolve
@@ -124,9 +125,11 @@ class CellJob:
     """That policy's train summary (from the cell's record)."""
 
 
-def run_cell(config: Config, cell: Cell, policy: dict[str, bytes] | None = None) -> PackedCell:
+def run_cell(config: Config, cell: Cell, policy: dict[str, bytes] | None = None, threads: int = 0) -> PackedCell:
     """Train and evaluate one cell in a temporary folder of its own (on the machine that runs it) and
     return its files; given ``policy`` (a packed policy folder), evaluate that instead of training.
+    ``threads``: this cell's share of the cores for MuJoCo's batch (0: all), where the config leaves
+    ``env.threads`` at 0.
     A failure is recorded, not raised. Nothing is written outside the temporary folder, which is
     deleted: the driver writes the cell folder (``_write``)."""
     import torch
@@ -135,6 +138,7 @@ def run_cell(config: Config, cell: Cell, policy: dict[str, bytes] | None = None)
     from pipeline.stages.train import train
 
     torch.set_num_threads(1)  # the same arithmetic on any executor: identical results
+    set_batch_threads(threads)
     names = {"cell": cell.name, "level": cell.level, "seed": cell.seed}
     if cell.memory is not None:
         names["memory"] = cell.memory
@@ -236,7 +240,8 @@ def _records(config: Config, jobs: list[CellJob], executor: str, address: str | 
     if executor == "ray":
         yield from _ray_records(config, jobs, address)
         return
-    calls = [(config, job.cell, job.policy) for job in jobs]
+    threads = max(1, (os.cpu_count() or 1) // workers) if workers > 1 else 0
+    calls = [(config, job.cell, job.policy, threads) for job in jobs]
     for k, packed in run_jobs(run_cell, calls, workers):
         yield jobs[k], packed, None
 
@@ -248,7 +253,7 @@ def _on_ray_node(config: Config, cell: Cell, policy: dict[str, bytes] | None) ->
     import pipeline
 
     node = ray.get_runtime_context().get_node_id()
-    return run_cell(config, cell, policy), node, str(Path(pipeline.__file__).parent)
+    return run_cell(config, cell, policy, threads=1), node, str(Path(pipeline.__file__).parent)  # num_cpus=1
 
 
 def _ray_records(config: Config, jobs: list[CellJob], address: str | None):
@@ -296,18 +301,25 @@ def sweep(
     address: str | None = None,
     workers: int | None = None,
     progress: bool = True,
+    analyse_only: bool = False,
 ) -> dict:
     """Run the grid's cells that are not finished with the same inputs (a rerun over an existing
-    ``out_dir`` runs only what changed, see :mod:`pipeline.stages.sweep_cells`), then aggregate."""
+    ``out_dir`` runs only what changed, see :mod:`pipeline.stages.sweep_cells`), then aggregate.
+    ``analyse_only``: run no cell; summarise the finished ones as they are, whatever their hashes say
+    (a new version of the analysis over old cells, which a code change would otherwise retrain)."""
     if executor not in EXECUTORS:
         raise StageError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if address is not None and executor != "ray":
         raise StageError("--address joins a Ray cluster: use it with --executor ray")
     out = Path(out_dir)
     cells = grid(config)
-    out.mkdir(parents=True, exist_ok=True)
-    workers = max(1, min(workers or os.cpu_count() or 1, len(cells)))
-    _execute(config, cells, out, executor, address, workers, progress)
+    if analyse_only:
+        if not (out / "cells").is_dir():
+            raise StageError(f"--analyse-only: {out} holds no sweep cells (run the sweep first)")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        workers = max(1, min(workers or os.cpu_count() or 1, len(cells)))
+        _execute(config, cells, out, executor, address, workers, progress)
 
     table, records = _collect(out, cells)
     analysis = analyse(table, cells, records=records)

@@ -19,6 +19,7 @@ import pandas as pd
 from pipeline import metrics
 from pipeline.artifacts import SOURCE_DOMAIN, CellRecord
 from pipeline.artifacts.sweep import SWEEP_MEMORY_COLUMN
+from randomization.profiles import ROBUSTNESS_GRID
 
 if TYPE_CHECKING:
     from pipeline.stages.sweep import Cell
@@ -71,11 +72,14 @@ def memory_reference(variants: list[str]) -> str:
     return "none" if "none" in variants else variants[0]
 
 
-def _memory_gap(rows: pd.DataFrame, reference: pd.DataFrame | None, versus: str, target: str) -> dict | None:
+def _memory_gap(
+    rows: pd.DataFrame, reference: pd.DataFrame | None, versus: str, target: str, source_domain: str = SOURCE_DOMAIN
+) -> dict | None:
     """One memory variant (``rows``: its cells' episodes, at one level or at all of them) in one
     target: its score and gap over its policies and episodes (crossed CIs), and, given the rows of
-    the reference variant ``versus``, the differences paired by (level, seed) and episode."""
-    scores = [_crossed_scores(rows, domain, MEMORY_POLICY) for domain in (SOURCE_DOMAIN, target)]
+    the reference variant ``versus``, the differences paired by (level, seed) and episode. The gap
+    is taken from ``source_domain`` (a robustness curve's nominal point: :func:`_memory_curves`)."""
+    scores = [_crossed_scores(rows, domain, MEMORY_POLICY) for domain in (source_domain, target)]
     (source, tgt), policies, episodes = _aligned(*scores)
     if not policies or not episodes:
         return None
@@ -90,7 +94,7 @@ def _memory_gap(rows: pd.DataFrame, reference: pd.DataFrame | None, versus: str,
     }
     if reference is None:
         return out
-    theirs = [_crossed_scores(reference, domain, MEMORY_POLICY) for domain in (SOURCE_DOMAIN, target)]
+    theirs = [_crossed_scores(reference, domain, MEMORY_POLICY) for domain in (source_domain, target)]
     (s, t, s_ref, t_ref), pairs, paired_episodes = _aligned(*scores, *theirs)
     if not pairs or not paired_episodes:
         return out
@@ -110,9 +114,67 @@ def _memory_gaps(rows: pd.DataFrame, reference: pd.DataFrame | None, versus: str
     return {target: gap for target, gap in gaps.items() if gap is not None}
 
 
-def _memory(table: pd.DataFrame, cells: list[Cell], targets: list[str], records: dict[str, CellRecord]) -> dict:
-    """Per memory variant (in grid order): per target over every level, per level and target, and
-    the variant's training time per iteration."""
+MEMORY_CURVES_FIRST = ("latency_steps", "motor_time_constant_s")
+"""The robustness parameters a memory comparison lists first: the loop-timing terms (issue 18's
+question: a delay or a lag is what one observation cannot show a memoryless policy). Every other
+parameter the cells were swept along follows, in ``ROBUSTNESS_GRID`` order: a history may as well
+identify a mass or a friction, and a list of the others could only fall behind the grid."""
+NOMINAL_POINT, SWEPT_POINT = "nominal-point", "swept-point"
+"""The two domains one robustness point is compared in (:func:`_curve_point`): the two rows of one
+parameter's curve both live in its ``sweep-<parameter>`` domain, told apart by severity."""
+
+
+def curve_parameters(points: pd.DataFrame) -> list[str]:
+    """The robustness parameters of ``points`` (robustness-sweep rows), in memory-comparison order
+    (:data:`MEMORY_CURVES_FIRST`, then the grid's); parameters the grid does not know are skipped,
+    as the evaluation's own curves skip them (``pipeline.stages.evaluate._robustness``)."""
+    present = set(points["parameter"])
+    order = [*MEMORY_CURVES_FIRST, *(p for p in ROBUSTNESS_GRID if p not in MEMORY_CURVES_FIRST)]
+    return [p for p in order if p in present]
+
+
+def _curve_point(rows: pd.DataFrame, nominal: float, severity: float) -> pd.DataFrame:
+    """One parameter's rows (``rows``) at its nominal point (as :data:`NOMINAL_POINT`) and at
+    ``severity`` (as :data:`SWEPT_POINT`): every point of a curve runs the same paired episodes, so
+    episode e of one is episode e of the other (a sweep point's episodes are not the source's:
+    fewer, from another batch)."""
+    at = rows["severity"]
+    return pd.concat(
+        [rows[at == nominal].assign(domain=NOMINAL_POINT), rows[at == severity].assign(domain=SWEPT_POINT)]
+    )
+
+
+def _memory_curves(points: pd.DataFrame, reference: pd.DataFrame | None, versus: str, parameters: list[str]) -> dict:
+    """Per robustness parameter, the swept values with a point and per value the variant's
+    comparison there (:func:`_memory_gap`: score at the point, gap from the curve's nominal point,
+    and the differences from ``versus`` paired by (level, seed) and episode)."""
+    out = {}
+    for parameter in parameters:
+        grid = ROBUSTNESS_GRID[parameter]  # the nominal value first
+        mine = points[points["parameter"] == parameter]
+        theirs = None if reference is None else reference[reference["parameter"] == parameter]
+        severities, compared = [], []
+        for severity in grid:
+            ref = None if theirs is None else _curve_point(theirs, grid[0], severity)
+            point = _memory_gap(_curve_point(mine, grid[0], severity), ref, versus, SWEPT_POINT, NOMINAL_POINT)
+            if point is not None:
+                severities.append(severity)
+                compared.append(point)
+        if compared:
+            out[parameter] = {"severities": severities, "points": compared}
+    return out
+
+
+def _memory(
+    table: pd.DataFrame,
+    cells: list[Cell],
+    targets: list[str],
+    records: dict[str, CellRecord],
+    points: pd.DataFrame | None = None,
+) -> dict:
+    """Per memory variant (in grid order): per target over every level, per level and target, the
+    variant's training time per iteration, and, given robustness-sweep rows (``points``), its
+    comparison along each swept parameter (``curves``: :func:`_memory_curves`, over every level)."""
     variants = list(dict.fromkeys(c.memory for c in cells))
     reference = memory_reference(variants)
     levels = list(dict.fromkeys(str(c.level) for c in cells))
@@ -138,6 +200,12 @@ def _memory(table: pd.DataFrame, cells: list[Cell], targets: list[str], records:
             "cells": len(trained),
             "train_s_per_iteration": float(np.mean(per_iteration)) if per_iteration else None,
         }
+    if points is not None and not points.empty:  # without: the summary of before, key for key
+        parameters = curve_parameters(points)
+        by_variant = {v: points[points[SWEEP_MEMORY_COLUMN] == v] for v in variants}
+        for variant in variants:
+            theirs = None if variant == reference else by_variant[reference]
+            out[variant]["curves"] = _memory_curves(by_variant[variant], theirs, reference, parameters)
     return {"memory_reference": reference, "memory": out}
 
 
@@ -173,11 +241,13 @@ def _answer(table: pd.DataFrame, levels: list[str], target: str, index: str | li
     out |= {"paired_policies": 0, "paired_episodes": 0, "better": False}
     if runner_up is None:
         return out
-    mine, theirs = (_crossed_scores(table[table["level"] == level], target, index) for level in (best, runner_up))
-    (mine, theirs), pairs, episodes = _aligned(mine, theirs)
-    if not pairs or not episodes:
+    if NO_DR in scored:
+        versus = {level: _paired(table, level, NO_DR, target, index) for level in scored if level != NO_DR}
+        out["versus_none"] = {level: v[0].as_dict() for level, v in versus.items() if v is not None}
+    paired = _paired(table, best, runner_up, target, index)
+    if paired is None:
         return out
-    difference = metrics.crossed_mean(mine.to_numpy() - theirs.to_numpy())
+    difference, pairs, episodes = paired
     # NaN bounds (one paired seed) compare false: no interval, no claim
     return out | {
         "difference": difference.as_dict(),
@@ -185,6 +255,20 @@ def _answer(table: pd.DataFrame, levels: list[str], target: str, index: str | li
         "paired_episodes": episodes,
         "better": bool(difference.low > 0),
     }
+
+
+NO_DR = "none"
+"""The level without randomisation, which every other level is also compared with (``versus_none``)."""
+
+
+def _paired(table: pd.DataFrame, level: str, other: str, target: str, index: str | list[str]):
+    """``level``'s target score minus ``other``'s, paired by policy and episode: (crossed interval,
+    pairs, episodes), or None without a pair."""
+    mine, theirs = (_crossed_scores(table[table["level"] == name], target, index) for name in (level, other))
+    (mine, theirs), pairs, episodes = _aligned(mine, theirs)
+    if not pairs or not episodes:
+        return None
+    return metrics.crossed_mean(mine.to_numpy() - theirs.to_numpy()), pairs, episodes
 
 
 CORRELATIONS = {"pearson": metrics.pearson, "spearman": metrics.spearman, "mmrv": metrics.mmrv}
@@ -219,8 +303,9 @@ def analyse(table: pd.DataFrame, cells: list[Cell], seed: int = 0, records: list
     ``memory`` column): a level's gap and score are over every variant's policies at it, and
     ``memory`` compares the variants (see :func:`_memory`; the records give their training times)."""
     rng = np.random.default_rng(seed)
+    points = None
     if "parameter" in table:  # robustness-sweep points have their own curves, not gaps
-        table = table[table["parameter"] == ""]
+        points, table = table[table["parameter"] != ""], table[table["parameter"] == ""]
     has_memory = any(c.memory is not None for c in cells)
     index = [SWEEP_MEMORY_COLUMN, "seed"] if has_memory else "seed"
     targets = [d for d in table["domain"].unique() if d != SOURCE_DOMAIN]
@@ -240,5 +325,6 @@ def analyse(table: pd.DataFrame, cells: list[Cell], seed: int = 0, records: list
         "unconverged": unconverged,
     }
     if has_memory:
-        out |= _memory(compared, cells, targets, {r.cell: r for r in records or ()})
+        converged = None if points is None else points[~points["cell"].isin(unconverged)]
+        out |= _memory(compared, cells, targets, {r.cell: r for r in records or ()}, converged)
     return out

@@ -96,8 +96,8 @@ def test_memory_specs_parse_to_what_they_name():
 def _tiny_toml(tmp_path):
     text = (CONFIGS / "cartpole.toml").read_text()
     text = text.replace("num_envs = 512", "num_envs = 32").replace("num_steps_per_env = 32", "num_steps_per_env = 8")
-    text = text.replace("iterations = 100", "iterations = 1").replace("eval_episodes = 100", "eval_episodes = 4")
-    text = text.replace("eval_interval = 10", "eval_interval = 0")
+    text = text.replace("iterations = 150", "iterations = 1").replace("eval_episodes = 100", "eval_episodes = 4")
+    text = text.replace("eval_interval = 10", "eval_interval = 0").replace("stop_at_threshold = true\n", "")
     path = tmp_path / "tiny.toml"
     path.write_text(text)
     return path

@@ -106,6 +106,24 @@ def test_the_best_level_is_recommended_with_a_ci_paired_by_seed_and_episode():
     )
 
 
+def test_every_level_is_compared_with_no_randomisation():
+    """Does randomising pay (Peng et al., 2018)? Each level minus none, paired by seed and episode as
+    the runner-up comparison, by hand; absent from a sweep without a none level."""
+    table = _table(np.random.default_rng(7), {"none": 0.0, "low": 0.15, "medium": 0.25})
+    answer = analyse(table, _cells())["answer"][TARGET]
+    assert list(answer["versus_none"]) == ["low", "medium"]
+    for level, effect in (("low", 0.15), ("medium", 0.25)):
+        scores = {name: _by_hand(table, name) for name in ("none", level)}
+        pairs = np.array([[scores[level][(s, e)] - scores["none"][(s, e)] for e in range(EPISODES)] for s in SEEDS])
+        assert tuple(answer["versus_none"][level].values()) == pytest.approx(_crossed_by_hand(pairs))
+        assert answer["versus_none"][level]["ci_low"] > effect - 0.05
+    summary = SweepSummary.from_dict({"experiment": "x", "cells": [], **analyse(table, _cells())})
+    assert summary.answer[TARGET].versus_none["medium"].value == pytest.approx(answer["versus_none"]["medium"]["value"])
+    cells = [Cell(level, seed) for level in ("low", "medium") for seed in SEEDS]
+    without = analyse(_table(np.random.default_rng(7), {"low": 0.15, "medium": 0.25}), cells)
+    assert "versus_none" not in without["answer"][TARGET]
+
+
 def test_no_level_is_better_when_the_paired_interval_covers_zero():
     """Two levels with the same effect: the best of them is still named, but the paired interval
     covers 0, so the answer is "no level is better"."""

@@ -76,7 +76,7 @@ def test_training_that_never_reaches_the_threshold_runs_its_budget_and_says_so(t
 
 
 def test_stop_at_threshold_is_loaded_strictly(tmp_path):
-    base = (CONFIGS / "cartpole.toml").read_text()
+    base = (CONFIGS / "cartpole.toml").read_text().replace("stop_at_threshold = true\n", "")
     path = tmp_path / "c.toml"
     path.write_text(base.replace("eval_interval = 10", "eval_interval = 0\nstop_at_threshold = true"))
     with pytest.raises(ConfigError, match=r"train\.stop_at_threshold: needs train\.eval_interval > 0"):
@@ -86,7 +86,9 @@ def test_stop_at_threshold_is_loaded_strictly(tmp_path):
         load_config(path)
     path.write_text(base.replace("eval_interval = 10", "eval_interval = 10\nstop_at_threshold = true"))
     assert load_config(path).train.stop_at_threshold is True
-    assert load_config(CONFIGS / "cartpole.toml").train.stop_at_threshold is False  # the default trains as before
+    path.write_text(base)
+    assert load_config(path).train.stop_at_threshold is False  # the default trains every iteration, as before
+    assert load_config(CONFIGS / "cartpole.toml").train.stop_at_threshold is True  # the shipped recipe converges
 
 
 def _train_record(converged: bool | None) -> dict:

@@ -13,7 +13,7 @@ import shutil
 import pandas as pd
 import pytest
 
-from pipeline.artifacts import CellRecord, read_cell, write_cell
+from pipeline.artifacts import CellRecord, StageError, read_cell, write_cell
 from pipeline.stages import sweep as sweep_stage
 from pipeline.stages import sweep_cells
 from pipeline.stages.sweep import grid, sweep
@@ -39,9 +39,9 @@ def rerun(first_run, tmp_path, monkeypatch):
     ran = []
     original = sweep_stage.run_cell
 
-    def counted(config, cell, policy=None):
+    def counted(config, cell, policy=None, threads=0):
         ran.append(cell.name)
-        return original(config, cell, policy)
+        return original(config, cell, policy, threads)
 
     monkeypatch.setattr(sweep_stage, "run_cell", counted)
     return out, ran
@@ -139,6 +139,20 @@ def test_a_code_change_reruns_every_cell(first_run, monkeypatch):
     jobs, why = sweep_stage._plan(config, grid(config), out)
     assert [j.cell.name for j in jobs] == ["none-seed1", "1.0-seed1"] and why["changed"] == 2
     assert all(j.policy is None for j in jobs)  # retrained, not only re-evaluated
+
+
+def test_analyse_only_summarises_old_cells_after_a_code_change_without_running_one(rerun, first_run, monkeypatch):
+    """After a code change every cell is out of date; --analyse-only runs none of them and gives the
+    summary of the cells as they are. Without a sweep folder it is one StageError line."""
+    out, ran = rerun
+    (out / "summary.json").unlink()
+    monkeypatch.setattr(sweep_cells, "source_digest", lambda: "another version of the code")
+    again = sweep(tiny_sweep(levels=LEVELS), out, executor="process", workers=1, progress=False, analyse_only=True)
+    assert ran == [] and (out / "summary.json").is_file()
+    assert json.dumps(again["levels"]) == json.dumps(first_run[1]["levels"])
+    with pytest.raises(StageError, match="holds no sweep cells"):
+        sweep(tiny_sweep(levels=LEVELS), out.parent / "nothing", analyse_only=True)
+    assert not (out.parent / "nothing").exists()
 
 
 def test_what_the_code_digest_covers(tmp_path):
