@@ -123,3 +123,23 @@ def cell_episodes(
             "seed": seed,
         }
     )
+
+
+def train_record(converged: bool | None) -> dict:
+    """A sweep cell's train summary as cell.json holds it; ``converged`` None: trained without
+    ``stop_at_threshold`` (no converged or iteration_budget keys)."""
+    train = {
+        "success_rate": 0.95,
+        "mean_normalised_score": 0.8,
+        "mean_return": 300.0,
+        "zero_action_mean_return": 10.0,
+        "diverged": 0,
+        "episodes": 100,
+        "iterations": 40,
+        "train_wall_time_s": 20.0,
+        "steps_per_s": 1000.0,
+        "env_steps": 40000,
+        "time_to_threshold_s": None,
+        "success_threshold": 0.9,
+    }
+    return train if converged is None else {**train, "converged": converged, "iteration_budget": 80}

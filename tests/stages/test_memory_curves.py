@@ -23,7 +23,7 @@ from pipeline.stages.sweep import Cell
 from pipeline.stages.sweep_analysis import analyse
 from randomization.profiles import ROBUSTNESS_GRID
 from reports.build import report
-from tests.support import CONFIGS, cell_episodes
+from tests.support import CONFIGS, cell_episodes, train_record
 
 FIXTURES = Path(__file__).resolve().parent.parent / "fixtures" / "memory_curves"
 VARIANTS = ("none", "gru")
@@ -83,25 +83,6 @@ def sweep_table(seed: int = 7, variants=VARIANTS) -> tuple[pd.DataFrame, list[Ce
     return pd.concat(frames, ignore_index=True), cells
 
 
-def _train(converged: bool) -> dict:
-    return {
-        "success_rate": 0.95,
-        "mean_normalised_score": 0.8,
-        "mean_return": 300.0,
-        "zero_action_mean_return": 10.0,
-        "diverged": 0,
-        "episodes": 100,
-        "iterations": 40,
-        "train_wall_time_s": 20.0,
-        "steps_per_s": 1000.0,
-        "env_steps": 40000,
-        "time_to_threshold_s": None,
-        "success_threshold": 0.9,
-        "converged": converged,
-        "iteration_budget": 80,
-    }
-
-
 def records(cells: list[Cell]) -> list[CellRecord]:
     """Every cell finished; UNCONVERGED ran out of its budget."""
     out = []
@@ -111,7 +92,7 @@ def records(cells: list[Cell]) -> list[CellRecord]:
             "level": c.level,
             "seed": c.seed,
             "status": "ok",
-            "train": _train(c.name != UNCONVERGED),
+            "train": train_record(c.name != UNCONVERGED),
         }
         out.append(CellRecord.from_dict(data if c.memory is None else {**data, "memory": c.memory}))
     return out

@@ -17,7 +17,7 @@ from pipeline.config import ConfigError, SweepConfig, load_config
 from pipeline.stages import train as train_stage
 from pipeline.stages.sweep import Cell, sweep
 from pipeline.stages.sweep_analysis import analyse
-from tests.support import CONFIGS, cell_episodes, tiny
+from tests.support import CONFIGS, cell_episodes, tiny, train_record
 
 TARGET = "proxy-moderate"
 
@@ -91,24 +91,6 @@ def test_stop_at_threshold_is_loaded_strictly(tmp_path):
     assert load_config(CONFIGS / "cartpole.toml").train.stop_at_threshold is True  # the shipped recipe converges
 
 
-def _train_record(converged: bool | None) -> dict:
-    train = {
-        "success_rate": 0.95,
-        "mean_normalised_score": 0.8,
-        "mean_return": 300.0,
-        "zero_action_mean_return": 10.0,
-        "diverged": 0,
-        "episodes": 100,
-        "iterations": 40,
-        "train_wall_time_s": 20.0,
-        "steps_per_s": 1000.0,
-        "env_steps": 40000,
-        "time_to_threshold_s": None,
-        "success_threshold": 0.9,
-    }
-    return train if converged is None else {**train, "converged": converged, "iteration_budget": 80}
-
-
 def _table(rng, levels=("none", "low", "medium"), seeds=(1, 2, 3), episodes=30) -> pd.DataFrame:
     """Every cell on the same episodes (a shared start effect); medium-seed2 scores far higher in
     the target than any other cell, so that it alone would make medium the best level."""
@@ -138,7 +120,7 @@ def test_an_unconverged_cell_is_flagged_and_left_out_of_every_comparison_between
                 "level": c.level,
                 "seed": c.seed,
                 "status": "ok",
-                "train": _train_record(False if c.name == "medium-seed2" else (None if c.seed == 3 else True)),
+                "train": train_record(False if c.name == "medium-seed2" else (None if c.seed == 3 else True)),
             }
         )
         for c in cells
