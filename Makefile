@@ -139,14 +139,11 @@ view: $(RUN)/report/index.html ## open EXP's recording in the Rerun viewer (the 
 
 # The CI regression gate: a small deterministic config per gated robot (pipeline/configs/regress/),
 # trained, evaluated and compared with reports/baselines/<robot>-regress.json.
-# acrobot is not gated (it keeps its parity check through ROBOTS): its regress config reaches 0 %
-# source success, below its train.success_threshold, so `pipeline baseline` refuses it and a
-# baseline with a floor of 0 could never fail. Tracked by the acrobot-learning issue; add it back
-# here once its training reaches the threshold.
+# A robot left out of REGRESS_ROBOTS is said why here ("# <robot> is not gated: ..."; tests/test_make.py).
 # go1 cannot learn to walk from scratch within CI's minutes (pipeline/configs/go1.toml: 700 PPO
 # iterations, about 25 min alone on 2 cores), so its regress config warm-starts from a committed
 # checkpoint of that training (pipeline/configs/regress/go1-init.pt) and trains 10 iterations on.
-REGRESS_ROBOTS := cartpole panda go1
+REGRESS_ROBOTS := cartpole acrobot panda go1
 REGRESS := $(RUNS)/regress
 REGRESS_EVAL_ARGS := --episodes 50 --no-sweeps --seed 0
 REGRESS_EVALS := $(foreach r,$(REGRESS_ROBOTS),$(REGRESS)/$(r)/eval/summary.json)

@@ -36,11 +36,11 @@ def _gated() -> list[str]:
 
 
 def test_regress_trains_and_evaluates_every_gated_robot_then_gates(tmp_path):
-    """`make regress` gates REGRESS_ROBOTS; a registered robot left out (acrobot: its training does
-    not reach its success threshold, so its baseline could never fail) is said why in the Makefile.
-    On HEAD every robot was gated, acrobot with a floor of 0."""
+    """`make regress` gates REGRESS_ROBOTS; a registered robot left out (the acrobot was, until its
+    training reached its success threshold: a baseline with a floor of 0 could never fail) is said
+    why in the Makefile."""
     gated = _gated()
-    assert gated and set(gated) < set(ROBOT_NAMES)
+    assert gated and set(gated) <= set(ROBOT_NAMES)
     commands = make("--no-print-directory", "-n", "-B", "regress", f"RUNS={tmp_path}").splitlines()
     makefile = (ROOT / "Makefile").read_text()
     for robot in ROBOT_NAMES:

@@ -73,9 +73,10 @@ class CartpoleSwingup(Task):
 class AcrobotSwingup(Task):
     """Swing the acrobot's tip up from hanging, driving only the elbow.
 
-    Reward: tip height mapped to [0, 1]. Success: the tip rises one link length above the
-    shoulder at some step of the episode: the classic acrobot goal (Sutton & Barto; Gym's
-    Acrobot-v1), here without ending the episode there.
+    Success: the tip rises one link length above the shoulder at some step of the episode: the
+    classic acrobot goal (Sutton & Barto; Gym's Acrobot-v1), here without ending the episode there.
+    Reward, in [0, 1]: ``goal_weight`` while the tip is at the goal height, plus the rest times the
+    squared tip height mapped to [0, 1] (``reward``'s comment says why not the height alone).
     """
 
     name = "acrobot_swingup"
@@ -88,6 +89,8 @@ class AcrobotSwingup(Task):
     """Elbow-to-tip length."""
     success_height_m = 1.0
     """One link length above the shoulder."""
+    goal_weight = 0.75
+    """The reward's share paid while the tip is at the goal height (issue 15's recipe)."""
 
     def observation_terms(self):
         return (
@@ -117,8 +120,17 @@ class AcrobotSwingup(Task):
         }
 
     def reward(self, ctx, action):
+        # Why not the tip height alone (the reward until issue 15): folding the forearm up and
+        # holding it there, tip level with the shoulder, earns half the maximum at every step, as
+        # much as swinging through the goal height, so PPO settled there (0 % success on every
+        # seed tried). Squaring the height pays the last metre more than the first, and the goal
+        # term pays the time spent where success is counted: folded now earns 0.0625 a step, a
+        # swing through the goal several times that.
+        h = self.tip_height_m(ctx.state.joint_pos)
         reach = self.upper_arm_m + self.forearm_m
-        return (self.tip_height_m(ctx.state.joint_pos) + reach) / (2 * reach)
+        height = (h + reach) / (2 * reach)
+        at_goal = h >= self.success_height_m
+        return self.goal_weight * at_goal + (1.0 - self.goal_weight) * height**2
 
     def in_success(self, ctx):
         return self.tip_height_m(ctx.state.joint_pos) >= self.success_height_m

@@ -19,10 +19,11 @@ import robots
 from pipeline.config import ConfigError, load_config
 from pipeline.env import TaskEnv
 from pipeline.policy_io import ContractError, PolicyContract
-from pipeline.sim import make_simulator
+from pipeline.sim import JointState, make_simulator
 from pipeline.sim.kinematics import PointKinematics
 from pipeline.stages.train import train
 from pipeline.tasks import TASKS, make_task
+from pipeline.tasks.base import StepContext
 from pipeline.train.rsl_rl_adapter import RslRlVecEnv, runner_config
 from randomization import ParamError
 from randomization.distributions import PRESETS, DomainRandomization, resolve
@@ -235,6 +236,28 @@ def test_acrobot_tip_height_matches_forward_kinematics():
     q = np.random.default_rng(0).uniform(-np.pi, np.pi, (16, 2))
     tip = PointKinematics(robot, "forearm", (0.0, 0.0, 1.0))(q)
     np.testing.assert_allclose(task.tip_height_m(q), tip[:, 2], atol=1e-12)
+
+
+def test_acrobot_reward_pays_the_goal_height_more_than_holding_the_forearm_folded():
+    """Issue 15: with the tip height alone as reward, folding the forearm up (tip level with the
+    shoulder) and holding it earned half the maximum at every step and PPO settled there. Now
+    hanging earns 0, folded 1/16, any pose at the goal height at least ``goal_weight``, upright 1."""
+    task = make_task("acrobot_swingup", robots.load("acrobot"))
+    poses = {
+        "hanging": (np.pi, 0.0),
+        "folded": (np.pi, np.pi),
+        "upper arm level, forearm up": (np.pi / 2, -np.pi / 2),  # tip 1 m above the shoulder
+        "upright": (0.0, 0.0),
+    }
+    q = np.array(list(poses.values()))
+    ctx = StepContext(JointState(q, np.zeros_like(q)), np.zeros((4, 0)), np.zeros((4, 1)))
+    np.testing.assert_allclose(task.tip_height_m(q), [-2.0, 0.0, 1.0, 2.0], atol=1e-12)
+    reward = dict(zip(poses, task.reward(ctx, np.zeros((4, 1))), strict=True))
+    assert reward["hanging"] == pytest.approx(0.0, abs=1e-12)
+    assert reward["folded"] == pytest.approx(1 / 16)
+    assert task.in_success(ctx).tolist() == [False, False, True, True]
+    assert reward["upper arm level, forearm up"] >= task.goal_weight > 10 * reward["folded"]
+    assert reward["upright"] == pytest.approx(1.0)
 
 
 def test_every_task_has_a_config():
