@@ -167,7 +167,7 @@ baseline: $(REGRESS_EVALS) ## rewrite reports/baselines/*.json from the regressi
 	$(PY) -m pipeline baseline --eval $(dir $(REGRESS_EVALS))
 
 bench-sweep: $(STAMP) ## benchmark: 1 vs 2 workers on the process pool and Ray, 4 short cart-pole cells
-	$(PY) -m pipeline.bench_sweep --json $(RUNS)/bench/sweep.json
+	$(PY) -m pipeline.bench_sweep --repeat 2 --json $(RUNS)/bench/sweep.json
 
 bench-eval: $(RUNS)/cartpole/policy/summary.json ## benchmark: 100 paired cartpole episodes, proxy vs bare Pinocchio
 	$(PY) -m pipeline.bench eval --policy $(RUNS)/cartpole/policy
