@@ -136,6 +136,11 @@ class ProxyTerms:
     ground_step_height_m: float = 0.0
     """Uneven ground: square tiles (``GROUND_TILE_M``) whose heights are drawn uniform in +-this."""
 
+    def payload_link_name(self, robot) -> str:
+        """The link carrying the payload: ``payload_link``, or unnamed, a legged robot's trunk (what
+        it carries) and an arm's last massive link (a tool). Not checked against the robot."""
+        return self.payload_link or (robot.base_link if robot.floating_base else robot.link_names[-1])
+
     def payload_position_m(self, com_m: np.ndarray) -> np.ndarray:
         """Where the payload sits in the payload link's frame, given that link's COM there."""
         com_m = np.asarray(com_m, dtype=np.float64)

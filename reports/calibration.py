@@ -99,10 +99,28 @@ def context(calibrations: list[Calibration]) -> list[dict]:
                 "heldout": {m: held[m]["normalised"] for m in ("nominal", "calibrated") if m in held},
                 "reduction": held.get("reduction"),
                 "warnings": s.get("warnings", []),
+                "inertial": _inertial(s.get("inertial")),
                 "overlay": c.predictions is not None,
             }
         )
     return out
+
+
+def _inertial(block: dict | None) -> dict | None:
+    """calibrate's ``inertial`` block as the template shows it: the identifiable combinations, each
+    joint body's mass share in them, and the torque score (overall and worst joint, in %) per model."""
+    if not block:
+        return None
+    scores = {
+        model: {"overall_pct": 100 * e["overall"], "worst_pct": 100 * max(e["per_joint"].values())}
+        for model, e in (block.get("torque_error_vs_truth") or {}).items()
+    }
+    return {
+        "combinations": block["identifiable_combinations"],
+        "parameters": block["parameters"],
+        "mass_shares": block["mass_share_identifiable"],
+        "torque": scores,
+    }
 
 
 def overlay(c: Calibration) -> go.Figure | None:

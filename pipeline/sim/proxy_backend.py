@@ -61,9 +61,7 @@ class ProxySimulator(PinocchioSimulator):
             if terms.ground_step_height_m > 0:
                 self.set_uneven_ground(TileGround(GROUND_TILE_M, terms.ground_step_height_m))
             self.set_ground_slope(np.zeros(num_envs))
-        # Unnamed, the payload rides on a legged robot's trunk (what it carries), else on the arm's
-        # last massive link (a tool).
-        link = profile.proxy.payload_link or (robot.base_link if robot.floating_base else robot.link_names[-1])
+        link = profile.proxy.payload_link_name(robot)
         if link not in robot.link_names:
             raise RobotError(f"profile {profile.name}: payload_link '{link}' is not a massive link of '{robot.name}'")
         self._payload_link = robot.link_names.index(link)

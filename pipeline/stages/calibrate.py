@@ -11,7 +11,12 @@ multiple shooting (``pipeline.calibration.fit``) and writes, through a temporary
   (cost at nominal and at the fit); held-out RMSE per joint of windows of ``heldout_horizon_s``
   predicted from the measured state, before (the nominal model) and after; and, for logs
   ``record`` wrote (their sidecar names the profile), each parameter's error against the profile's
-  truth and whether its interval covers it;
+  truth and whether its interval covers it; and for fixed-base robots ``inertial``
+  (``pipeline.calibration.identifiability``): how many combinations of the inertial parameters the
+  logged motion identifies, each joint body's mass share in them, and, for recorded logs, the RMS
+  joint-torque error of the nominal and of the calibrated inertials against the truth's (payload
+  included) over the logged motion -- the identifiable part of the parameter error, which a serial
+  arm's per-link masses are not;
 - ``heldout_predictions.parquet`` (with held-out runs): those held-out windows row by row, measured,
   predicted by the nominal model and by the calibrated one (``_predictions``), for the report's overlays;
 - ``manifest.json``.
@@ -35,6 +40,7 @@ import pandas as pd
 
 from pipeline.artifacts import StageError, atomic_output, write_manifest
 from pipeline.calibration import fit as F
+from pipeline.calibration import identifiability
 from pipeline.calibration.logs import LogError, driven_robot, read_logs
 from randomization import ParamBatch
 from randomization.profiles import RealityProfile
@@ -90,6 +96,8 @@ def calibrate(
     truth = _truth(robot, logs.sidecar)
     if truth is not None:
         _score(summary["parameters"], params, truth, robot)
+    if not robot.floating_base:
+        summary["inertial"] = _inertial(robot, logs, params, result, logs.sidecar)
     predictions = None
     if logs.heldout:
         summary["heldout"], predictions = _heldout(
@@ -183,12 +191,17 @@ def _warnings(params, result, unc) -> list[str]:
     return out
 
 
+def _profile(sidecar: dict) -> RealityProfile | None:
+    """The reality profile ``record`` drew the logs in (its sidecar says), or None for other logs."""
+    profile = sidecar.get("source", {}).get("profile")
+    return None if profile is None else RealityProfile.from_dict(profile, where="log.json: source.profile")
+
+
 def _truth(robot, sidecar: dict):
     """(ParamBatch of 1, latency steps, motor lag s) of the world record drew, or None for other logs."""
-    profile = sidecar.get("source", {}).get("profile")
-    if profile is None:
+    p = _profile(sidecar)
+    if p is None:
         return None
-    p = RealityProfile.from_dict(profile, where="log.json: source.profile")
     return p.physics.compose(ParamBatch.nominal(robot, 1)), int(p.loop.latency_steps), p.proxy.motor_time_constant_s
 
 
@@ -205,6 +218,34 @@ def _score(table: list[dict], params, truth, robot) -> None:
         row["truth"] = true
         row["error_rel"] = (total_fit / total_true - 1) if total_true else None
         row["ci_covers_truth"] = row["ci_low"] is not None and row["ci_low"] <= true <= row["ci_high"]
+
+
+def _inertial(robot, logs, params, result, sidecar: dict) -> dict:
+    """What the logs identify of the inertials (``identifiability``): the regressor's rank over the
+    logged motion, each joint body's mass share in the identifiable space, and for recorded logs the
+    torque score of the nominal and the calibrated inertials against the truth (payload included
+    when the proxy recorded them)."""
+    regressor = identifiability.InertialRegressor(robot, *identifiability.samples(logs.train + logs.heldout))
+    space = regressor.identifiable_space()
+    out = {
+        "samples": int(regressor.matrix.shape[0]),
+        "parameters": int(regressor.matrix.shape[2]),
+        "identifiable_combinations": int(space.shape[0]),
+        "mass_share_identifiable": regressor.mass_shares(),
+    }
+    p = _profile(sidecar)
+    if p is not None:
+        # Another backend recorded the physics terms only (record warns): no payload in that world.
+        proxy = p.proxy if sidecar["source"].get("backend", "proxy") == "proxy" else None
+        truth = identifiability.model_at(robot, p.physics.compose(ParamBatch.nominal(robot, 1)), proxy)
+        fitted, _ = F.to_batch(robot, params, result.x[:, None])
+        out["torque_error_vs_truth"] = {
+            "nominal": identifiability.torque_error(
+                regressor, identifiability.model_at(robot, ParamBatch.nominal(robot, 1)), truth
+            ),
+            "calibrated": identifiability.torque_error(regressor, identifiability.model_at(robot, fitted), truth),
+        }
+    return out
 
 
 def _heldout(

@@ -62,6 +62,13 @@ def test_a_calibrate_folder_given_adds_fitted_against_true_parameters(evaluated,
         row = re.search(rf"<code>{re.escape(p['key'])}</code>.*?</tr>", section, re.S).group(0)
         assert f"{p['value']:.4f}" in row and f"{p['truth']:.4f}" in row
         assert ("yes" if p["ci_covers_truth"] else "no") in row
+    inertial = summary["inertial"]
+    paragraph = re.search(r'<p class="note inertial-identifiability">(.*?)</p>', section, re.S).group(1)
+    assert (
+        f"identifies {inertial['identifiable_combinations']} combinations of the {inertial['parameters']}" in paragraph
+    )
+    calibrated_pct = 100 * inertial["torque_error_vs_truth"]["calibrated"]["overall"]
+    assert f"RMS error {calibrated_pct:.1f} %" in paragraph
     assert "calibration-0" in figure_ids(html)
     traces = json.loads(json.loads(re.search(r'id="figure-data">(.*?)</script>', html, re.S).group(1))["calibration-0"])
     assert {t["name"] for t in traces["data"]} == {"measured", "nominal", "calibrated"}

@@ -81,6 +81,11 @@ def test_calibrate_recovers_known_parameter_errors(tmp_path, cartpole, known_log
     rows = {r["key"]: r for r in summary["parameters"]}
     assert rows["link_mass_scale.pole"]["truth"] == pytest.approx(1.2)
     assert abs(rows["link_mass_scale.pole"]["error_rel"]) < 0.02
+    # The inertial torque score: the nominal's torques are the truth's / 1.2 (every mass x 1.2),
+    # the fit's within its masses' 2 %.
+    torque = summary["inertial"]["torque_error_vs_truth"]
+    assert torque["nominal"]["overall"] == pytest.approx(1 - 1 / 1.2, rel=1e-6)
+    assert torque["calibrated"]["overall"] < 0.02
 
 
 def test_the_example_log_is_accepted(tmp_path, cartpole):
