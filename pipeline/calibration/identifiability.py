@@ -111,10 +111,11 @@ class InertialRegressor:
         q, _ = np.linalg.qr(basis.T)
         return q.T
 
-    def mass_shares(self) -> dict[str, float]:
+    def mass_shares(self, space: np.ndarray | None = None) -> dict[str, float]:
         """Per joint body (its joint's name): the share of its mass's unit vector in the identifiable
-        space (1: the logs fix that mass alone; 0: no torque depends on it alone)."""
-        space = self.identifiable_space()
+        space (1: the logs fix that mass alone; 0: no torque depends on it alone). ``space``: that
+        space if the caller has it already (``identifiable_space``, an SVD of the whole regressor)."""
+        space = self.identifiable_space() if space is None else space
         out = {}
         for j in range(self.bodies):
             name = self.layout.model.names[j + 1]
@@ -124,11 +125,14 @@ class InertialRegressor:
         return out
 
 
-def model_at(robot, params: ParamBatch, proxy: ProxyTerms | None = None) -> pin.Model:
+def model_at(
+    robot, params: ParamBatch, proxy: ProxyTerms | None = None, layout: PinocchioModel | None = None
+) -> pin.Model:
     """The Pinocchio model at ``params`` (row 0), with the payload of ``proxy`` (a reality profile's
     proxy terms) composed into its link as the reality proxy composes it: a point mass of
-    payload_mass_fraction x the link's mass at ``payload_position_m``."""
-    layout = PinocchioModel(robot)
+    payload_mass_fraction x the link's mass at ``payload_position_m``. ``layout``: ``robot``'s
+    PinocchioModel if the caller has one (a regressor's), so the URDF is not read again."""
+    layout = PinocchioModel(robot) if layout is None else layout
     mass, com, inertia = (
         np.array(params.link_mass_kg(robot)[0]),
         np.array(params.link_com_m(robot)[0]),

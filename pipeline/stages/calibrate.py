@@ -93,11 +93,12 @@ def calibrate(
     unc = F.uncertainty(result)
     warnings = _warnings(params, result, unc) + _bypassed(robot is not own and "pd_gain" in groups)
     summary = _summary(robot, logs, logs_dir, rows * dt, shooting, params, result, unc, fit_s, warnings)
-    truth = _truth(robot, logs.sidecar)
+    profile = _profile(logs.sidecar)
+    truth = _truth(robot, profile)
     if truth is not None:
         _score(summary["parameters"], params, truth, robot)
     if not robot.floating_base:
-        summary["inertial"] = _inertial(robot, logs, params, result, logs.sidecar)
+        summary["inertial"] = _inertial(robot, logs, params, result, truth, profile)
     predictions = None
     if logs.heldout:
         summary["heldout"], predictions = _heldout(
@@ -197,9 +198,9 @@ def _profile(sidecar: dict) -> RealityProfile | None:
     return None if profile is None else RealityProfile.from_dict(profile, where="log.json: source.profile")
 
 
-def _truth(robot, sidecar: dict):
-    """(ParamBatch of 1, latency steps, motor lag s) of the world record drew, or None for other logs."""
-    p = _profile(sidecar)
+def _truth(robot, p: RealityProfile | None):
+    """(ParamBatch of 1, latency steps, motor lag s) of the world record drew in (``_profile``), or
+    None for other logs."""
     if p is None:
         return None
     return p.physics.compose(ParamBatch.nominal(robot, 1)), int(p.loop.latency_steps), p.proxy.motor_time_constant_s
@@ -220,30 +221,30 @@ def _score(table: list[dict], params, truth, robot) -> None:
         row["ci_covers_truth"] = row["ci_low"] is not None and row["ci_low"] <= true <= row["ci_high"]
 
 
-def _inertial(robot, logs, params, result, sidecar: dict) -> dict:
+def _inertial(robot, logs, params, result, truth, profile: RealityProfile | None) -> dict:
     """What the logs identify of the inertials (``identifiability``): the regressor's rank over the
-    logged motion, each joint body's mass share in the identifiable space, and for recorded logs the
-    torque score of the nominal and the calibrated inertials against the truth (payload included
-    when the proxy recorded them)."""
+    logged motion, each joint body's mass share in the identifiable space, and for recorded logs
+    (``truth``, ``profile``: ``_truth``, ``_profile``) the torque score of the nominal and the
+    calibrated inertials against the truth (payload included when the proxy recorded them)."""
     regressor = identifiability.InertialRegressor(robot, *identifiability.samples(logs.train + logs.heldout))
     space = regressor.identifiable_space()
     out = {
         "samples": int(regressor.matrix.shape[0]),
         "parameters": int(regressor.matrix.shape[2]),
         "identifiable_combinations": int(space.shape[0]),
-        "mass_share_identifiable": regressor.mass_shares(),
+        "mass_share_identifiable": regressor.mass_shares(space),
     }
-    p = _profile(sidecar)
-    if p is not None:
+    if truth is not None:
         # Another backend recorded the physics terms only (record warns): no payload in that world.
-        proxy = p.proxy if sidecar["source"].get("backend", "proxy") == "proxy" else None
-        truth = identifiability.model_at(robot, p.physics.compose(ParamBatch.nominal(robot, 1)), proxy)
+        proxy = profile.proxy if logs.sidecar["source"].get("backend", "proxy") == "proxy" else None
         fitted, _ = F.to_batch(robot, params, result.x[:, None])
+        true_model, nominal, calibrated = (
+            identifiability.model_at(robot, batch, terms, regressor.layout)
+            for batch, terms in ((truth[0], proxy), (ParamBatch.nominal(robot, 1), None), (fitted, None))
+        )
         out["torque_error_vs_truth"] = {
-            "nominal": identifiability.torque_error(
-                regressor, identifiability.model_at(robot, ParamBatch.nominal(robot, 1)), truth
-            ),
-            "calibrated": identifiability.torque_error(regressor, identifiability.model_at(robot, fitted), truth),
+            "nominal": identifiability.torque_error(regressor, nominal, true_model),
+            "calibrated": identifiability.torque_error(regressor, calibrated, true_model),
         }
     return out
 
