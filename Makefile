@@ -140,9 +140,10 @@ view: $(RUN)/report/index.html ## open EXP's recording in the Rerun viewer (the 
 # The CI regression gate: a small deterministic config per gated robot (pipeline/configs/regress/),
 # trained, evaluated and compared with reports/baselines/<robot>-regress.json.
 # A robot left out of REGRESS_ROBOTS is said why here ("# <robot> is not gated: ..."; tests/test_make.py).
-# go1 cannot learn to walk from scratch within CI's minutes (pipeline/configs/go1.toml: 700 PPO
-# iterations, about 25 min alone on 2 cores), so its regress config warm-starts from a committed
-# checkpoint of that training (pipeline/configs/regress/go1-init.pt) and trains 10 iterations on.
+# go1 cannot learn to walk from scratch within CI's minutes (pipeline/configs/go1.toml: 750 PPO
+# iterations, about 27 min alone on 2 cores), so its regress config warm-starts from a committed
+# checkpoint of an earlier, memoryless 700-iteration training (pipeline/configs/regress/go1-init.pt)
+# and trains 10 iterations on.
 REGRESS_ROBOTS := cartpole acrobot panda go1
 REGRESS := $(RUNS)/regress
 REGRESS_EVAL_ARGS := --episodes 50 --no-sweeps --seed 0

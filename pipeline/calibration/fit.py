@@ -2,14 +2,15 @@
 interface) as the model.
 
 The problem is multiple shooting: every run is cut into short windows (``horizon_rows`` control
-steps), each re-initialised from the *measured* state at its first row and driven by the logged
-commands, so a model error shows as a window's short drift rather than as one long divergence
-that no gradient can follow. The residual is every predicted position and velocity minus the
-measured one, divided by that channel's spread over the training runs (unitless, so joints and
-units weigh alike). All windows of every parameter set of a finite-difference Jacobian run as one
-``mujoco.batch`` of (1 + n) x windows simulations, stepped one physics step at a time so that each
-window keeps the physics-step schedule of its own log rows (``round(period / timestep)`` steps per
-row: irregular control periods are followed, not assumed).
+steps), each re-initialised from the *measured* state at its first row (a local cubic over it and
+its neighbours: ``smoothed_start``) and driven by the logged commands, so a model error shows as a
+window's short drift rather than as one long divergence that no gradient can follow. The residual
+is every predicted position and velocity minus the measured one, divided by that channel's spread
+over the training runs (unitless, so joints and units weigh alike). All windows of every parameter
+set of a finite-difference Jacobian run as one ``mujoco.batch`` of (1 + n) x windows simulations,
+stepped one physics step at a time so that each window keeps the physics-step schedule of its own log
+rows (``round(period / timestep)`` steps per row: irregular control periods are followed, not
+assumed).
 
 The optimiser is ``mujoco.minimize.least_squares`` (numpy only; a box-bounded Levenberg-Marquardt):
 ``mujoco.sysid`` also ships in mujoco 4.0.1 but imports scipy, absl and colorama, none of which this
@@ -82,6 +83,21 @@ SINGULAR_RATIO = 1e-3
 """A column-normalised Jacobian singular value below this fraction of the largest is a direction the
 logs cannot identify."""
 WEIGHT_FLOOR = 1e-6
+START_HALF_WIDTH_ROWS = 2
+"""A window starts from a local cubic fit of the measured positions and velocities over its first
+row +- this many rows (``smoothed_start``), not from the raw row. Why: each window's prediction is
+driven by its start, so sensor noise there is noise in the *input* of the fit (errors in variables),
+and the least-squares answer to a noisy start is more dissipation -- parameters that make a prediction
+forget its start. Measured on the Panda's torque logs (README, calibrate), adding one term at a time
+to a proxy world of the physics terms only: white sensor noise alone (noise_scale 1.5: 3 mrad,
+0.03 rad/s) moved the big joints' friction -22, +59, -22, +40 % (7 of 7 within 5 % without it); the
+sensor bias, quantisation, motor lag, stiction, payload and the finer timestep alone did not (within
+6 %, joint 2's +23 % under bias the exception). The width trades that noise against the cubic's own
+error (README: the table of half-widths 0, 2, 3, 4 on the moderate proxy's torque logs and on
+noise-free ones): 2 (5 rows, 0.1 s at 50 Hz) cuts a sample's white noise to 0.7x and, on the Panda's
+moderate logs, friction on joints 1-4 from -44, +117, -30, +46 % to -10, +66, -20, +30 % and the
+inertial torque score from 0.46 % to 0.24 %, while on noise-free logs it costs at most 2.7 % of
+friction (3 and 4 cost 11 % and 26 % there: the cubic's error on the excitation's fast components)."""
 
 
 @dataclass(frozen=True)
@@ -246,6 +262,10 @@ class Shooting:
         """(W, L): physics steps after the window's start at which each of its rows is measured."""
         self.length = int(self.sample_steps.max(initial=0))
         self.measured = np.array(measured).reshape(self.windows, horizon_rows, -1)  # (W, L, 2J)
+        first = [smoothed_start(runs[ri], s) for ri, s in starts]
+        self.start_q = np.array([q for q, _ in first]).reshape(self.windows, robot.n_joints)
+        self.start_qd = np.array([qd for _, qd in first]).reshape(self.windows, robot.n_joints)
+        """(W, J) each window's initial positions and velocities (``smoothed_start``)."""
         self._sims: dict[int, object] = {}
 
     @property
@@ -287,9 +307,7 @@ class Shooting:
             n, make_simulator("mujoco", self.robot, n, threads=self.threads)
         )
         sim.set_params(_repeat(batch, w))
-        q0 = np.array([self.runs[ri].q[s] for ri, s in self.starts])
-        qd0 = np.array([self.runs[ri].qd[s] for ri, s in self.starts])
-        sim.reset(JointState(np.tile(q0, (k, 1)), np.tile(qd0, (k, 1))))
+        sim.reset(JointState(np.tile(self.start_q, (k, 1)), np.tile(self.start_qd, (k, 1))))
         commands = np.broadcast_to(self.commands(delay, lag_s), (k, w, self.length, len(self.robot.actuated)))
         commands = commands.reshape(n, self.length, -1)
         out = np.full((k, w, self.sample_steps.shape[1], 2 * self.robot.n_joints), np.nan)
@@ -314,6 +332,20 @@ class Shooting:
         for sim in self._sims.values():
             sim.close()
         self._sims.clear()
+
+
+def smoothed_start(run: Run, row: int, half_width: int = START_HALF_WIDTH_ROWS) -> tuple[np.ndarray, np.ndarray]:
+    """(q, qd) at ``row`` of ``run``: each measured channel's least-squares cubic in time over the
+    rows within ``half_width`` of it (fewer on the side of a run's end), evaluated at the row's time.
+    Irregular periods are followed (the fit is in the logged times)."""
+    lo, hi = max(0, row - half_width), min(run.rows, row + half_width + 1)
+    if hi - lo < 4:
+        return run.q[row].copy(), run.qd[row].copy()
+    t = run.time_s[lo:hi] - run.time_s[row]
+    basis = np.vander(t, 4, increasing=True)  # 1, t, t^2, t^3
+    coef, *_ = np.linalg.lstsq(basis, np.concatenate([run.q[lo:hi], run.qd[lo:hi]], 1), rcond=None)
+    q, qd = np.split(coef[0], 2)  # the value at t = 0
+    return q, qd
 
 
 def _repeat(batch: ParamBatch, times: int) -> ParamBatch:
