@@ -87,12 +87,13 @@ START_HALF_WIDTH_ROWS = 2
 """A window starts from a local cubic fit of the measured positions and velocities over its first
 row +- this many rows (``smoothed_start``), not from the raw row. Why: each window's prediction is
 driven by its start, so sensor noise there is noise in the *input* of the fit (errors in variables),
-and the least-squares answer to a noisy start is more dissipation -- parameters that make a prediction
-forget its start. Measured on the Panda's torque logs (README, calibrate), adding one term at a time
-to a proxy world of the physics terms only: white sensor noise alone (noise_scale 1.5: 3 mrad,
-0.03 rad/s) moved the big joints' friction -22, +59, -22, +40 % (7 of 7 within 5 % without it); the
-sensor bias, quantisation, motor lag, stiction, payload and the finer timestep alone did not (within
-6 %, joint 2's +23 % under bias the exception). The width trades that noise against the cubic's own
+and least squares answers a noisy start with biased dissipation: friction and damping off, either
+way joint by joint, so that predictions depend on their starts as the noise makes them seem to.
+Measured on the Panda's torque logs (README, calibrate), adding one term at a time to a proxy world
+of the physics terms only: white sensor noise alone (noise_scale 1.5: 3 mrad, 0.03 rad/s) moved the
+big joints' friction -22, +59, -22, +40 % (7 of 7 within 1 % without it); the sensor bias,
+quantisation, motor lag, stiction, payload and the finer timestep alone did not (within 6 %, joint
+2's +23 % under bias the exception). The width trades that noise against the cubic's own
 error (README: the table of half-widths 0, 2, 3, 4 on the moderate proxy's torque logs and on
 noise-free ones): 2 (5 rows, 0.1 s at 50 Hz) cuts a sample's white noise to 0.7x and, on the Panda's
 moderate logs, friction on joints 1-4 from -44, +117, -30, +46 % to -10, +66, -20, +30 % and the
