@@ -630,7 +630,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     robot = robots.resolve(args.robot, args.urdf, args.repair)
     groups = tuple(g.strip() for g in args.fit.split(",") if g.strip())
     s = calibrate(
-        robot, args.logs, args.out, groups, args.horizon, args.heldout_horizon, args.max_delay, args.iterations
+        robot,
+        args.logs,
+        args.out,
+        groups,
+        args.horizon,
+        args.heldout_horizon,
+        args.max_delay,
+        args.iterations,
+        args.threads,
     )
     print(f"fit {len(s['parameters'])} parameters in {s['fit_wall_s']:.0f} s; delay {s['delay_steps']} control steps")
     for row in s["parameters"]:
@@ -667,6 +675,12 @@ def _add_calibrate_parser(sub) -> None:
     )
     p.add_argument("--max-delay", type=int, default=3, help="largest command delay tried, control steps (default 3)")
     p.add_argument("--iterations", type=int, default=20, help="Levenberg-Marquardt iterations at most (default 20)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=0,
+        help="MuJoCo batch threads of the fit (default 0: all cores)",
+    )
     p.set_defaults(func=cmd_calibrate)
 
 

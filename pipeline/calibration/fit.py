@@ -1,9 +1,10 @@
-"""Fit engine-neutral physical parameters to joint logs, with MuJoCo (through the Simulator
-interface) as the model.
+"""The model calibrate fits engine-neutral physical parameters to joint logs with: MuJoCo, through
+the Simulator interface, and the fitted parameters.
 
 The problem is multiple shooting: every run is cut into short windows (``horizon_rows`` control
-steps), each re-initialised from the *measured* state at its first row (a local cubic over it and
-its neighbours: ``smoothed_start``) and driven by the logged commands, so a model error shows as a
+steps), each started from a state near the measured one at its first row (the fit solves it:
+``free_starts``; the held-out evaluation takes a local cubic of the measured rows around it:
+``smoothed_start``) and driven by the logged commands, so a model error shows as a
 window's short drift rather than as one long divergence that no gradient can follow. The residual
 is every predicted position and velocity minus the measured one, divided by that channel's spread
 over the training runs (unitless, so joints and units weigh alike). All windows of every parameter
@@ -12,21 +13,9 @@ stepped one physics step at a time so that each window keeps the physics-step sc
 rows (``round(period / timestep)`` steps per row: irregular control periods are followed, not
 assumed).
 
-The optimiser is ``mujoco.minimize.least_squares`` (numpy only; a box-bounded Levenberg-Marquardt):
-``mujoco.sysid`` also ships in mujoco 4.0.1 but imports scipy, absl and colorama, none of which this
-project installs, so it cannot be imported here. Parameters live in a scaled space
+The fit itself (the windows' starts solved as unknowns of their own, the optimiser, the intervals,
+the delay) is ``optimise``; ``free_starts`` holds the starts. Parameters live in a scaled space
 (value = neutral + x * unit) so that one finite-difference step suits every one of them.
-
-Uncertainty: covariance = s^2 (J^T J)^-1 at the optimum (s^2 = residual sum of squares / (m - n)),
-95 % intervals +-1.96 sigma. It assumes independent residuals; model errors the parameters cannot
-express (a payload, stiction, motor lag) are correlated in time, so the intervals are optimistic
-there -- calibrate scores their coverage against a known truth. A direction of the column-normalised
-Jacobian whose singular value is below ``SINGULAR_RATIO`` of the largest is a combination the logs
-do not determine: its parameters are named in a warning.
-
-Latency: the command a robot applies can be ``delay`` control steps old (the proxy's latency_steps).
-Delay is not a PhysicsParams field (it is a loop term); it is chosen as the integer 0..max_delay
-with the least cost and reported beside the parameters.
 """
 
 from __future__ import annotations
@@ -34,7 +23,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from mujoco import minimize
 
 from pipeline.calibration.logs import Run
 from pipeline.sim import JointState, make_simulator
@@ -79,26 +67,23 @@ moment m (c + offset), so without the offsets a fit of an arm's masses absorbs t
 COM shifts (7-17 % of the Panda's link COM distances) into the masses."""
 FD_STEP = 1e-3
 """Finite-difference step in the scaled space (a mass scale: 1e-4)."""
-SINGULAR_RATIO = 1e-3
-"""A column-normalised Jacobian singular value below this fraction of the largest is a direction the
-logs cannot identify."""
 WEIGHT_FLOOR = 1e-6
+DIVERGED = 1e3
+"""The weighted residual of a diverged simulation's sample."""
 START_HALF_WIDTH_ROWS = 2
-"""A window starts from a local cubic fit of the measured positions and velocities over its first
-row +- this many rows (``smoothed_start``), not from the raw row. Why: each window's prediction is
-driven by its start, so sensor noise there is noise in the *input* of the fit (errors in variables),
-and least squares answers a noisy start with biased dissipation: friction and damping off, either
-way joint by joint, so that predictions depend on their starts as the noise makes them seem to.
-Measured on the Panda's torque logs (README, calibrate), adding one term at a time to a proxy world
-of the physics terms only: white sensor noise alone (noise_scale 1.5: 3 mrad, 0.03 rad/s) moved the
-big joints' friction -22, +59, -22, +40 % (7 of 7 within 1 % without it); the sensor bias,
-quantisation, motor lag, stiction, payload and the finer timestep alone did not (within 6 %, joint
-2's +23 % under bias the exception). The width trades that noise against the cubic's own
-error (README: the table of half-widths 0, 2, 3, 4 on the moderate proxy's torque logs and on
-noise-free ones): 2 (5 rows, 0.1 s at 50 Hz) cuts a sample's white noise to 0.7x and, on the Panda's
-moderate logs, friction on joints 1-4 from -44, +117, -30, +46 % to -10, +66, -20, +30 % and the
-inertial torque score from 0.46 % to 0.24 %, while on noise-free logs it costs at most 2.7 % of
-friction (3 and 4 cost 11 % and 26 % there: the cubic's error on the excitation's fast components)."""
+"""Where a window's start is first put: a local cubic fit of the measured positions and velocities
+over its first row +- this many rows (``smoothed_start``), not the raw row. The fit then solves each
+start (``free_starts``); the held-out windows start from it as it is. Why not the raw row: each
+window's prediction is driven by its start, so sensor noise there is noise in the *input* of the fit
+(errors in variables), and least squares answers a noisy start with biased dissipation: friction and
+damping off, either way joint by joint (Panda torque logs, a proxy world of the physics terms plus
+white sensor noise: joints 1-4 -22, +59, -22, +40 %, no interval covering the truth; 7 of 7 within 1 %
+without the noise). The width trades that noise against the cubic's own error (README: half-widths
+0, 2, 3, 4 on the moderate proxy's torque logs and on noise-free ones): 2 (5 rows, 0.1 s at 50 Hz)
+cuts a sample's white noise to 0.7x while on noise-free logs it costs at most 2.7 % of friction (3
+and 4 cost 11 % and 26 % there: the cubic's error on the excitation's fast components). As the first
+guess of the solved starts it only needs to be near: one Gauss-Newton step from it converges on
+smooth windows (tests/calibration/test_free_starts.py)."""
 
 
 @dataclass(frozen=True)
@@ -299,16 +284,23 @@ class Shooting:
             out[:, k] = motor
         return out
 
-    def predict(self, batch: ParamBatch, delay: int, lag_s: np.ndarray | None = None) -> np.ndarray:
+    def predict(
+        self, batch: ParamBatch, delay: int, lag_s: np.ndarray | None = None, start: np.ndarray | None = None
+    ) -> np.ndarray:
         """(k, W, L, 2J) predicted positions and velocities at every window's rows, k = batch's
-        environments / parameter sets."""
+        environments / parameter sets; each window from ``start`` ((W, 2J) or (k, W, 2J): positions
+        then velocities; None: the smoothed measured ``start_q``, ``start_qd``)."""
         k, w = batch.num_envs, self.windows
         n = k * w
         sim = self._sims.get(n) or self._sims.setdefault(
             n, make_simulator("mujoco", self.robot, n, threads=self.threads)
         )
         sim.set_params(_repeat(batch, w))
-        sim.reset(JointState(np.tile(self.start_q, (k, 1)), np.tile(self.start_qd, (k, 1))))
+        if start is None:
+            start = np.concatenate([self.start_q, self.start_qd], 1)
+        nj = self.robot.n_joints
+        start = np.broadcast_to(start, (k, w, 2 * nj)).reshape(n, 2 * nj)
+        sim.reset(JointState(start[:, :nj].copy(), start[:, nj:].copy()))
         commands = np.broadcast_to(self.commands(delay, lag_s), (k, w, self.length, len(self.robot.actuated)))
         commands = commands.reshape(n, self.length, -1)
         out = np.full((k, w, self.sample_steps.shape[1], 2 * self.robot.n_joints), np.nan)
@@ -322,11 +314,13 @@ class Shooting:
                 out[:, wins, rows] = both[:, wins]
         return out
 
-    def residual(self, batch: ParamBatch, delay: int, lag_s: np.ndarray | None = None) -> np.ndarray:
+    def residual(
+        self, batch: ParamBatch, delay: int, lag_s: np.ndarray | None = None, start: np.ndarray | None = None
+    ) -> np.ndarray:
         """(m, k) weighted prediction errors; a diverged simulation counts as a large error."""
-        pred = self.predict(batch, delay, lag_s)
+        pred = self.predict(batch, delay, lag_s, start)
         r = (pred - self.measured[None]) * self.weights
-        r = np.where(np.isfinite(r), r, 1e3)
+        r = np.where(np.isfinite(r), r, DIVERGED)
         return r.reshape(r.shape[0], -1).T.copy()
 
     def close(self) -> None:
@@ -360,100 +354,13 @@ def channel_weights(runs: list[Run]) -> np.ndarray:
     return 1.0 / np.maximum(both.std(axis=0), WEIGHT_FLOOR)
 
 
-@dataclass
-class FitResult:
-    x: np.ndarray
-    delay: int
-    cost: float
-    """Sum of squared weighted residuals at the optimum (data only, no prior)."""
-    jacobian: np.ndarray
-    """(m, n) of the data residual at the optimum."""
-    residual: np.ndarray
-    iterations: int
-    delay_costs: dict[int, float]
-    """Cost at nominal parameters per candidate delay (how the delay was chosen)."""
-
-
 class Objective:
-    """The data residual of a Shooting for scaled parameters, with or without the prior rows."""
+    """The residual of a Shooting for scaled parameters x (n, k), every window from its smoothed
+    measured start (the held-out evaluation; the fit solves the starts: ``free_starts``)."""
 
     def __init__(self, shooting: Shooting, robot, params: list[Parameter]):
         self.shooting, self.robot, self.params = shooting, robot, params
-        self.prior = np.array([p.prior for p in params])[:, None]
 
     def data(self, x: np.ndarray, delay: int) -> np.ndarray:
         batch, lag = to_batch(self.robot, self.params, x.reshape(len(self.params), -1))
         return self.shooting.residual(batch, delay, lag)
-
-    def with_prior(self, x: np.ndarray, delay: int) -> np.ndarray:
-        return np.concatenate([self.data(x, delay), self.prior * x.reshape(len(self.params), -1)])
-
-    def cost(self, x: np.ndarray, delay: int) -> float:
-        return _cost(self.data(x[:, None], delay))
-
-
-def fit(shooting: Shooting, robot, params: list[Parameter], max_delay: int, max_iter: int) -> FitResult:
-    """Least squares over the parameters, the delay chosen first at nominal, then checked at the optimum."""
-    objective = Objective(shooting, robot, params)
-    lo, hi = bounds_of(params)
-    x = np.clip(np.zeros(len(params)), lo, hi)
-    costs = {d: objective.cost(x, d) for d in range(max_delay + 1)}
-    delay = min(costs, key=costs.get)
-    iterations = 0
-    for _ in range(3):  # refit while a neighbouring delay fits the optimum better
-        x, trace = minimize.least_squares(
-            x,
-            lambda z, d=delay: objective.with_prior(z, d),
-            bounds=(lo, hi),
-            eps=FD_STEP,
-            max_iter=max_iter,
-            verbose=0,
-            x_scale="jac",
-        )
-        iterations += len(trace)
-        here = objective.cost(x, delay)
-        neighbours = {d: objective.cost(x, d) for d in (delay - 1, delay + 1) if 0 <= d <= max_delay}
-        better = [d for d, c in neighbours.items() if c < here]
-        if not better:
-            break
-        delay = min(better, key=neighbours.get)
-    r = objective.data(x[:, None], delay)
-    bounds = [lo[:, None], hi[:, None]]
-    jac, _ = minimize.jacobian_fd(lambda z: objective.data(z, delay), x[:, None], r, np.float64(FD_STEP), 0, bounds)
-    return FitResult(x, delay, _cost(r), jac, r[:, 0], iterations, costs)
-
-
-def _cost(r: np.ndarray) -> float:
-    return float(np.sum(r[:, 0] ** 2))
-
-
-@dataclass(frozen=True)
-class Uncertainty:
-    sigma_x: np.ndarray
-    """(n,) standard deviation of each scaled parameter (inf where unidentifiable)."""
-    weak: list[list[int]]
-    """Per near-singular direction: the parameters (indices) that carry it."""
-    singular_ratios: np.ndarray
-
-
-def uncertainty(result: FitResult) -> Uncertainty:
-    """covariance = s^2 (J^T J)^-1 (pseudo-inverse over the identifiable directions), and the
-    near-singular directions of the column-normalised Jacobian (module docstring)."""
-    jac = result.jacobian
-    m, n = jac.shape
-    s2 = result.cost / max(m - n, 1)
-    norms = np.linalg.norm(jac, axis=0)
-    scaled = jac / np.maximum(norms, 1e-300)
-    _, sv, vt = np.linalg.svd(scaled, full_matrices=False)
-    ratios = sv / sv[0] if sv[0] > 0 else np.zeros_like(sv)
-    weak = []
-    for i in np.flatnonzero(ratios < SINGULAR_RATIO):
-        weak.append([int(j) for j in np.flatnonzero(np.abs(vt[i]) > 0.3)] or [int(np.argmax(np.abs(vt[i])))])
-    keep = ratios >= SINGULAR_RATIO
-    inv = (vt[keep].T / sv[keep] ** 2) @ vt[keep]  # (scaled^T scaled)^+
-    sigma = np.full(n, np.inf)
-    moved = norms > 0  # a parameter no residual depends on has no interval at all
-    sigma[moved] = np.sqrt(np.maximum(s2 * np.diag(inv)[moved], 0)) / norms[moved]
-    for group in weak:
-        sigma[group] = np.inf
-    return Uncertainty(sigma, weak, ratios)

@@ -17,8 +17,8 @@ the ten parameters of a link together, and where the truth has the same shape (t
 every link uniformly) the masses are recovered on logs the model class holds exactly (the Panda,
 MuJoCo-recorded, inertial terms only, no noise: links 3-7 within 0.1 %, links 1-2 within 5 % at the
 prior's pull). Along those ties the dependence is weak, so what the model cannot express moves the
-masses far while the torques stay right: the Panda in the moderate proxy, masses 0.77-2.0 x nominal
-for the true 1.1, torques within 0.24 %; in a proxy world of the profile's physics terms alone,
+masses far while the torques stay right: the Panda in the moderate proxy, masses 0.80-2.0 x nominal
+for the true 1.1, torques within 0.26 %; in a proxy world of the profile's physics terms alone,
 torques within 0.06 %, masses still 0.89-2.0 (README, calibrate).
 
 The score that the logs do support: the inertial model's joint torques against the truth's over

@@ -2,14 +2,16 @@
 
 ``calibrate(robot, logs_dir, out_dir, ...)`` reads a log folder (``pipeline.calibration.logs``: the
 sidecar, train/ and heldout/ runs), fits the parameter groups asked for (``fit.GROUPS``) by
-multiple shooting (``pipeline.calibration.fit``) and writes, through a temporary folder:
+multiple shooting, every window's start solved beside them (``pipeline.calibration.fit``: the
+model; ``free_starts``: the starts; ``optimise``: the least squares and intervals), and writes,
+through a temporary folder:
 
 - ``params.json``: the fitted parameters in the PhysicsParams JSON form (relative to the robot's
   nominal, links and joints by name), usable as a new nominal;
 - ``summary.json``: per parameter the value, its 95 % interval, its bounds and whether the logs
   identify it; the chosen command delay (control steps) and motor lag (torque robots); residuals
-  (cost at nominal and at the fit); held-out RMSE per joint of windows of ``heldout_horizon_s``
-  predicted from the measured state, before (the nominal model) and after; and, for logs
+  (cost at nominal and at the fit, the windows' start rows included); held-out RMSE per joint of windows of ``heldout_horizon_s``
+  predicted from the measured state (a local cubic at its start), before (the nominal model) and after; and, for logs
   ``record`` wrote (their sidecar names the profile), each parameter's error against the profile's
   truth and whether its interval covers it; and for fixed-base robots ``inertial``
   (``pipeline.calibration.identifiability``): how many combinations of the inertial parameters the
@@ -40,7 +42,7 @@ import pandas as pd
 
 from pipeline.artifacts import StageError, atomic_output, write_manifest
 from pipeline.calibration import fit as F
-from pipeline.calibration import identifiability
+from pipeline.calibration import identifiability, optimise
 from pipeline.calibration.logs import LogError, driven_robot, read_logs
 from randomization import ParamBatch
 from randomization.profiles import RealityProfile
@@ -68,6 +70,7 @@ def calibrate(
     max_delay: int = 3,
     max_iter: int = 20,
     threads: int = 0,
+    progress: bool = True,
 ) -> dict:
     out_dir = Path(out_dir)
     if out_dir.exists():
@@ -88,9 +91,9 @@ def calibrate(
     params = F.parameters(robot, groups)
     _check_enough(shooting, params, Path(logs_dir))
     start = time.time()
-    result = F.fit(shooting, robot, params, max_delay, max_iter)
+    result = optimise.fit(shooting, robot, params, max_delay, max_iter, progress)
     fit_s = time.time() - start
-    unc = F.uncertainty(result)
+    unc = optimise.uncertainty(result)
     warnings = _warnings(params, result, unc) + _bypassed(robot is not own and "pd_gain" in groups)
     summary = _summary(robot, logs, logs_dir, rows * dt, shooting, params, result, unc, fit_s, warnings)
     profile = _profile(logs.sidecar)
@@ -135,7 +138,7 @@ def _summary(robot, logs, logs_dir, horizon_s, shooting, params, result, unc, fi
         "delay_costs_at_nominal": {str(k): v for k, v in result.delay_costs.items()},
         "cost_nominal": result.delay_costs[0],
         "cost_fit": result.cost,
-        "rms_residual_fit": float(np.sqrt(result.cost / shooting.size)),
+        "rms_residual_fit": float(np.sqrt(result.cost / result.residual.size)),
         "iterations": result.iterations,
         "fit_wall_s": fit_s,
         "parameters": _parameter_table(params, result, unc),

@@ -171,3 +171,17 @@ def test_cli_bad_logs_are_one_line_and_exit_2(tmp_path):
     )
     assert result.returncode == 2
     assert result.stderr.strip().count("\n") == 0 and "log.json: missing" in result.stderr
+
+
+def test_cli_takes_threads_and_shows_the_fits_progress(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "pipeline", "calibrate", "--robot", "cartpole", "--logs", FIXTURE]
+        + ["--out", tmp_path / "cal", "--fit", "mass", "--iterations", "2", "--threads", "1"],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "fit 2 parameters" in result.stdout and (tmp_path / "cal" / "params.json").is_file()
+    assert "calibrate cartpole" in result.stderr  # the Levenberg-Marquardt iterations' bar
