@@ -1,5 +1,5 @@
-"""The model calibrate fits engine-neutral physical parameters to joint logs with: MuJoCo, through
-the Simulator interface, and the fitted parameters.
+"""The model of calibrate's fit: the joint logs' multiple-shooting windows simulated in MuJoCo
+(through the Simulator interface) for given engine-neutral physical parameters, and those parameters.
 
 The problem is multiple shooting: every run is cut into short windows (``horizon_rows`` control
 steps), each started from a state near the measured one at its first row (the fit solves it:

@@ -7,8 +7,7 @@ project installs, so it cannot be imported here. It sees the reduced residual of
 (the windows' starts solved for every x) and its projected Jacobian.
 
 Uncertainty: covariance = s^2 (J^T J)^-1 at the optimum (s^2 = residual sum of squares /
-(m - n - the starts' unknowns)),
-95 % intervals +-1.96 sigma. It assumes independent residuals; model errors the parameters cannot
+(m - n - the starts' unknowns)), 95 % intervals +-1.96 sigma. It assumes independent residuals; model errors the parameters cannot
 express (a payload, stiction, motor lag) are correlated in time, so the intervals are optimistic
 there -- calibrate scores their coverage against a known truth. A direction of the column-normalised
 Jacobian whose singular value is below ``SINGULAR_RATIO`` of the largest is a combination the logs
