@@ -21,7 +21,7 @@ Measured (README, calibrate: Panda torque logs, a proxy world of the physics ter
 noise): with raw starts the big joints' friction was off by -22..+59 % and none of their intervals
 covered the truth; with the starts solved it is off by -43..+27 % and every interval of friction,
 damping and lag covers it (15 of 15, from 7): the error left is the logs' information, and the
-intervals now say so. The cost: 2.7x (Panda) to 3.7x (cart-pole) the fit time of fixed starts.
+intervals now say so. The cost: 5x (Panda) to 6x (cart-pole) the fit time of fixed starts.
 """
 
 from __future__ import annotations
