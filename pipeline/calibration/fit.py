@@ -314,13 +314,19 @@ class Shooting:
                 out[:, wins, rows] = both[:, wins]
         return out
 
+    def errors(
+        self, batch: ParamBatch, delay: int, lag_s: np.ndarray | None = None, start: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(k, W, L, 2J) weighted prediction errors (``predict``'s arguments); a diverged simulation's
+        sample counts as DIVERGED."""
+        r = (self.predict(batch, delay, lag_s, start) - self.measured[None]) * self.weights
+        return np.where(np.isfinite(r), r, DIVERGED)
+
     def residual(
         self, batch: ParamBatch, delay: int, lag_s: np.ndarray | None = None, start: np.ndarray | None = None
     ) -> np.ndarray:
-        """(m, k) weighted prediction errors; a diverged simulation counts as a large error."""
-        pred = self.predict(batch, delay, lag_s, start)
-        r = (pred - self.measured[None]) * self.weights
-        r = np.where(np.isfinite(r), r, DIVERGED)
+        """(m, k) the weighted prediction errors, one column per parameter set."""
+        r = self.errors(batch, delay, lag_s, start)
         return r.reshape(r.shape[0], -1).T.copy()
 
     def close(self) -> None:

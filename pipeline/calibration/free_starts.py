@@ -72,8 +72,7 @@ class FreeStarts:
         or (k, W, 2J)."""
         sh = self.shooting
         batch, lag = to_batch(self.robot, self.params, x)
-        pred = sh.predict(batch, delay, lag, start)
-        rows = np.where(np.isfinite(pred), (pred - sh.measured[None]) * sh.weights, DIVERGED)
+        rows = sh.errors(batch, delay, lag, start)
         first = np.broadcast_to((start - self.measured_start) * sh.weights, (x.shape[1], *self.initial.shape))
         return np.concatenate([first[:, :, None], rows], 2).reshape(x.shape[1], sh.windows, -1)
 
